@@ -95,7 +95,7 @@ def run_bench(
     gen = torch.Generator(device).manual_seed(seed)
     enc = cfg.encoder
     video = torch.randn(batch, 3, enc.frames, enc.img_height, enc.img_width, generator=gen, device=device)
-    ego = torch.randn(batch, len(cfg.conditioning.ego_features), generator=gen, device=device)
+    ego = torch.randn(batch, cfg.conditioning.num_inputs, generator=gen, device=device)
     command = torch.randint(0, cfg.conditioning.commands, (batch,), generator=gen, device=device)
     icfg = cfg.interaction
     steps = cfg.rollout_steps

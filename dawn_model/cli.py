@@ -193,9 +193,7 @@ def eval_command(
         "Latency: median ms to plan one window from its clip (encoder included), batch 1.",
     ]
     if protocol == "navsim":
-        notes.append(
-            "PDM score re-implemented on the unified schema, not NAVSIM's simulator (eval/pdms.py)."
-        )
+        notes.append("PDM score re-implemented on the unified schema, not NAVSIM's simulator (eval/pdms.py).")
     json_path, md_path = write_report(
         results, out, title=title, notes=notes, meta={"protocol": protocol, **options}
     )
@@ -352,7 +350,13 @@ def plan(
     row = windows.filter(pl.col("window_id") == window)
     if row.height != 1:
         raise DawnDataError(ds.root / "index", f"no window {window!r} in the index")
-    t = window_targets(ds, row, model.cfg.conditioning.ego_features, model.cfg.trajectory.poses)
+    t = window_targets(
+        ds,
+        row,
+        model.cfg.conditioning.ego_features,
+        model.cfg.trajectory.poses,
+        model.cfg.conditioning.history_poses,
+    )
     z, c = encode_windows(model, EvalWindows(ds, row, [], t.ego_status, t.command))
     options = {} if rounds is None else {"rounds": rounds}
     if prompt_trajectory is not None:

@@ -86,6 +86,10 @@ class DenoiserConfig:
     qkv_bias: bool = True
     modes: int = 6  # trajectory hypotheses denoised jointly
     refine_queries: int = 6  # distinct refinement-round queries; later rounds reuse the last one
+    # mode anchors: each mode starts its solve from its own anchor trajectory (k-means centres of the
+    # training futures, noised to the diffusion's truncation) and is trained towards the ground truth when
+    # its anchor is the nearest; False: every mode starts from pure noise and is assigned winner-take-all
+    anchors: bool = False
 
     def __post_init__(self) -> None:
         _positive(self, "dim", "depth", "heads", "mlp_ratio", "modes", "refine_queries")
@@ -101,11 +105,22 @@ class DiffusionConfig:
     sample_steps: int = 5  # DPM-Solver++ steps per denoiser solve
     solver_order: Literal[1, 2] = 2
     timestep_spacing: Literal["linspace", "leading", "trailing"] = "linspace"
+    # fraction of the schedule in use: training noises to timesteps below truncation * train_timesteps and
+    # sampling starts there (truncated diffusion from mode anchors); 1.0 is the whole schedule
+    truncation: float = 1.0
+
+    @property
+    def active_timesteps(self) -> int:
+        return max(1, round(self.truncation * self.train_timesteps))
 
     def __post_init__(self) -> None:
         _positive(self, "train_timesteps", "sample_steps", "beta_start", "beta_end")
-        if self.sample_steps > self.train_timesteps:
-            raise ValueError(f"sample_steps = {self.sample_steps} exceeds train_timesteps")
+        if not 0 < self.truncation <= 1:
+            raise ValueError(f"truncation = {self.truncation} must lie in (0, 1]")
+        if self.sample_steps > self.active_timesteps:
+            raise ValueError(
+                f"sample_steps = {self.sample_steps} exceeds the {self.active_timesteps} timesteps in use"
+            )
 
 
 @dataclass
@@ -116,6 +131,19 @@ class ConditioningConfig:
     )
     ego_scale: list[float] = field(default_factory=lambda: [10.0, 2.0, 3.0, 3.0, 0.5])  # typical magnitudes
     commands: int = 4  # driving commands: 0 left, 1 straight, 2 right, 3 unknown
+    # past ego poses (x, y, yaw in the current frame) before the current one, oldest first, appended to the
+    # ego status: NAVSIM's agent input carries them, and the ego-status MLP baseline sees them too
+    history_poses: int = 0
+    history_scale: list[float] = field(default_factory=lambda: [10.0, 1.0, 0.2])  # x, y, yaw magnitudes
+
+    @property
+    def num_inputs(self) -> int:
+        """Length of the ego-status vector: the features, then 3 values per history pose."""
+        return len(self.ego_features) + 3 * self.history_poses
+
+    @property
+    def input_scale(self) -> list[float]:
+        return [*self.ego_scale, *(self.history_scale * self.history_poses)]
 
     def __post_init__(self) -> None:
         if not self.ego_features:
@@ -127,6 +155,10 @@ class ConditioningConfig:
         if any(s <= 0 for s in self.ego_scale):
             raise ValueError("ego_scale entries must be positive")
         _positive(self, "commands")
+        if self.history_poses < 0:
+            raise ValueError(f"history_poses must be >= 0, got {self.history_poses}")
+        if len(self.history_scale) != 3 or any(s <= 0 for s in self.history_scale):
+            raise ValueError("history_scale must be three positive magnitudes (x, y, yaw)")
 
 
 @dataclass
@@ -204,6 +236,11 @@ class ModelConfig:
             raise ValueError(
                 f"interaction.horizon_s = {self.interaction.horizon_s} needs {round(steps)} future states, "
                 f"more than predictor.target_frames = {self.predictor.target_frames}"
+            )
+        if self.conditioning.history_poses >= self.encoder.frames:
+            raise ValueError(
+                f"conditioning.history_poses = {self.conditioning.history_poses} must be below the "
+                f"{self.encoder.frames} context frames (the last one is the current pose)"
             )
 
     @property

@@ -9,8 +9,10 @@ Inference (the paper's Algorithm "DAWN Inference"):
         a_{k+1} = G(q_ref_k, c, z_fut, a_k)         refinement
     tau = H(a_K)
 
-Every G call is a full DPM-Solver++ solve from Gaussian noise over M modes at once; a_k is the denoised
-trajectory set of round k (normalised, (B, M, H, 3)) together with the action states it was decoded from.
+Every G call is a full DPM-Solver++ solve over M modes at once, from Gaussian noise or, with mode anchors
+([model.denoiser] anchors), from each mode's anchor trajectory noised to the diffusion's truncation. a_k is
+the denoised trajectory set of round k (normalised, (B, M, H, 3)) together with the action states it was
+decoded from.
 With ``rollout_modes = "all"`` each mode gets its own world rollout and its refinement tokens read only
 their own world; with ``"best"`` only the top-scoring mode is rolled out and its world is shared.
 
@@ -20,8 +22,10 @@ Ablations: ``rounds`` (K), ``horizon_s`` (T_w; 0 means no rollout, refinement th
 
 Training forward of stage 4 (Algorithm "DAWN Training"): the proposal and R refinement rounds are each
 trained as one denoising step at a random timestep (noised ground truth -> clean trajectory, planning
-loss). The hypothesis a_r passed on to the next round is, per ``train_hypotheses``, either that step's
-detached prediction ("one_step", cheap) or a no-grad solve exactly as at inference ("solver"). Each
+loss; with anchors: noised anchors -> the ground truth for the mode whose anchor is nearest to it, which is
+also the classification target, as in truncated-diffusion planners). The hypothesis a_r passed on to the
+next round is, per ``train_hypotheses``, either that step's detached prediction ("one_step", cheap) or a
+no-grad solve exactly as at inference ("solver"). Each
 round's rollout z_fut^(r) = P(z, c, a_r) keeps its gradient, so the planning loss of the refinement also
 trains the predictor, and the world loss compares to z_target the rollout of the mode closest to the
 ground truth (the maneuver that was actually driven).
@@ -43,7 +47,7 @@ from dawn_model.modules.denoiser import PROPOSAL, ActionDenoiser
 from dawn_model.modules.encoder import VJEPA2Encoder
 from dawn_model.modules.predictor import WorldPredictor
 from dawn_model.modules.resampler import AutoEncoderResampler
-from dawn_model.trajectory import TrajectoryNormalizer
+from dawn_model.trajectory import TrajectoryNormalizer, kmeans_anchors
 
 
 @dataclass
@@ -99,11 +103,33 @@ class DAWN(nn.Module):
             )
             self.aux_head = ActionHead(den.dim)
         self.normalizer = TrajectoryNormalizer(poses, cfg.trajectory.mean, cfg.trajectory.std)
+        if den.anchors:  # (M, H, 3) metres; until fitted every anchor is the configured mean trajectory
+            self.register_buffer("anchors", self.normalizer.mean.unsqueeze(0).repeat(den.modes, 1, 1))
         self.diffusion = Diffusion(cfg.diffusion)
 
     @property
     def device(self) -> torch.device:
         return self.normalizer.mean.device
+
+    @torch.no_grad()
+    def fit_trajectories(self, trajs: Tensor) -> None:
+        """Fit the normaliser (and the mode anchors, when used) to training futures (N, H, 3) metres."""
+        self.normalizer.fit(trajs)
+        if self.cfg.denoiser.anchors:
+            self.anchors.copy_(kmeans_anchors(trajs, self.cfg.denoiser.modes).to(self.anchors))
+
+    def mode_prior(self, batch: int) -> Tensor | None:
+        """Normalised anchors (B, M, H, 3) every solve and training step starts from; None without anchors."""
+        if not self.cfg.denoiser.anchors:
+            return None
+        return self.normalizer.normalize(self.anchors).unsqueeze(0).expand(batch, -1, -1, -1)
+
+    def anchor_assignment(self, trajectory: Tensor, valid: Tensor) -> Tensor | None:
+        """Mode whose anchor is nearest to each ground truth (B,) long; None without anchors."""
+        if not self.cfg.denoiser.anchors:
+            return None
+        anchors = self.anchors.unsqueeze(0).expand(trajectory.shape[0], -1, -1, -1)
+        return assign_modes(anchors, torch.nan_to_num(trajectory.to(anchors.dtype)), valid)
 
     # building blocks -----------------------------------------------------------------------------------
     def encode(self, video: Tensor) -> Tensor:
@@ -134,8 +160,8 @@ class DAWN(nn.Module):
             last["states"], last["logits"] = states, logits
             return poses
 
-        x_T = _noise((b, denoiser.modes, denoiser.poses, 3), c.device, generator)
-        x0 = self.diffusion.sample(model_fn, x_T)
+        noise = _noise((b, denoiser.modes, denoiser.poses, 3), c.device, generator)
+        x0 = self.diffusion.sample(model_fn, self.diffusion.initial(noise, self.mode_prior(b)))
         return ActionState(trajectory=x0, logits=last["logits"].float(), states=last["states"])
 
     def decode(self, state: ActionState) -> tuple[Tensor, Tensor]:
@@ -264,12 +290,16 @@ class DAWN(nn.Module):
         hypothesis: Tensor | None,
         generator: torch.Generator | None,
     ) -> tuple[Tensor, Tensor]:
-        """One training denoising step on noised ground truth: predicted x0 (B, M, H, 3) and logits (B, M)."""
+        """One training denoising step: predicted x0 (B, M, H, 3) and logits (B, M).
+
+        Every mode is noised from the ground truth, or with anchors from its own anchor."""
         denoiser, head = planner
         b = x0.shape[0]
         t = self.diffusion.sample_timesteps(b, x0.device, generator)
         noise = _noise((b, denoiser.modes, *x0.shape[1:]), x0.device, generator)
-        x_t = self.diffusion.add_noise(x0.unsqueeze(1).expand_as(noise), noise, t)
+        prior = self.mode_prior(b)
+        start = x0.unsqueeze(1).expand_as(noise) if prior is None else prior.to(noise.dtype)
+        x_t = self.diffusion.add_noise(start, noise, t)
         poses, logits = head(denoiser(x_t, t, c, kv, role, hypothesis))
         return poses, logits
 
@@ -297,7 +327,13 @@ class DAWN(nn.Module):
             kv = self.aux_denoiser.project_memory(self.aux_denoiser.memory(c, context=z))
             poses, logits = self._denoise_step(planner, c, kv, x0, PROPOSAL, None, generator)
             plan = planning_loss(
-                self.normalizer.denormalize(poses), logits, trajectory, lcfg, self.cfg.trajectory.dt, valid
+                self.normalizer.denormalize(poses),
+                logits,
+                trajectory,
+                lcfg,
+                self.cfg.trajectory.dt,
+                valid,
+                self.anchor_assignment(trajectory, valid),
             )
             out["aux_planning"], out["aux_l2"] = plan["total"], plan["l2"]
             total = total + lcfg.aux_planning * plan["total"]
@@ -351,9 +387,12 @@ class DAWN(nn.Module):
         valid, x0 = self._targets(trajectory, mask)
         context = self.denoiser.memory(c, context=z)
         context_kv = self.denoiser.project_memory(context)
+        assigned = self.anchor_assignment(trajectory, valid)
 
         def plan_terms(poses: Tensor, logits: Tensor) -> dict[str, Tensor]:
-            return planning_loss(self.normalizer.denormalize(poses), logits, trajectory, lcfg, dt, valid)
+            return planning_loss(
+                self.normalizer.denormalize(poses), logits, trajectory, lcfg, dt, valid, assigned
+            )
 
         def next_hypothesis(poses: Tensor, logits: Tensor, memory: Tensor, role: int, prev: Tensor | None):
             if icfg.train_hypotheses == "one_step":

@@ -6,6 +6,11 @@ first-order first and last step, final sigma zero): the same arithmetic as diffu
 ``DPMSolverMultistepScheduler`` with ``algorithm_type="dpmsolver++"``, ``solver_type="midpoint"``,
 ``lower_order_final=True`` and ``final_sigmas_type="zero"``, which a test checks step by step. It is
 written out here, stateless and batched, so that one model call per step serves every mode and sample.
+
+Truncation (``truncation < 1``) keeps only the low-noise start of the schedule, as truncated-diffusion
+planners do: training timesteps are drawn below ``truncation * train_timesteps``, the inference steps are
+spaced over that range, and a solve starts from a prior (the mode anchors) noised to its first step instead
+of from pure noise.
 """
 
 from __future__ import annotations
@@ -60,9 +65,9 @@ class Diffusion:
     def sample_timesteps(
         self, batch: int, device: torch.device, generator: torch.Generator | None = None
     ) -> Tensor:
-        """Uniform training timesteps (batch,) int64 in [0, train_timesteps)."""
+        """Uniform training timesteps (batch,) int64 in [0, active_timesteps) (all of them untruncated)."""
         source = generator.device if generator is not None else device
-        t = torch.randint(0, self.cfg.train_timesteps, (batch,), generator=generator, device=source)
+        t = torch.randint(0, self.cfg.active_timesteps, (batch,), generator=generator, device=source)
         return t.to(device)
 
     def add_noise(self, x0: Tensor, noise: Tensor, t: Tensor) -> Tensor:
@@ -76,8 +81,15 @@ class Diffusion:
         return x0 if self.prediction == "sample" else noise
 
     # sampling ---------------------------------------------------------------------------------------
+    def initial(self, noise: Tensor, prior: Tensor | None = None) -> Tensor:
+        """The sample a solve starts from: pure noise, or a prior noised to the first inference step."""
+        if prior is None:
+            return noise
+        t = self.timesteps[:1].to(prior.device).expand(prior.shape[0])
+        return self.add_noise(prior.to(noise.dtype), noise, t)
+
     def _inference_timesteps(self, steps: int) -> Tensor:
-        n = self.cfg.train_timesteps
+        n = self.cfg.active_timesteps
         if self.cfg.timestep_spacing == "linspace":
             ts = np.linspace(0, n - 1, steps + 1).round()[::-1][:-1]
         elif self.cfg.timestep_spacing == "leading":

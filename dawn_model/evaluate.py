@@ -84,7 +84,9 @@ def eval_windows(
     scenes = load_scenes(dataset, window_ids=ids, history=history, future=future, stride=stride)
     by_id = {s.window_id: s for s in scenes}
     scenes = [by_id[i] for i in ids]
-    targets = window_targets(dataset, held_out, cfg.conditioning.ego_features, cfg.trajectory.poses)
+    targets = window_targets(
+        dataset, held_out, cfg.conditioning.ego_features, cfg.trajectory.poses, cfg.conditioning.history_poses
+    )
     train = []
     if with_train:
         train = load_scenes(dataset, split="train", history=history, future=future, stride=stride)

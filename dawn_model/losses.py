@@ -4,7 +4,9 @@ Winner-take-all mode assignment: of the M predicted trajectories, the *winner* i
 smallest mean planar (x, y) L2 distance to the ground truth over the valid poses, measured in metres on
 detached predictions. The mode logits are trained with cross-entropy towards the winner, and the
 regression, velocity and yaw terms apply to the winner only, so the modes are free to spread over
-different plausible futures instead of collapsing onto their mean.
+different plausible futures instead of collapsing onto their mean. With mode anchors the assignment is
+given instead (the mode whose anchor is nearest to the ground truth), so each mode keeps its maneuver and the
+classifier a target it can learn from the inputs.
 """
 
 from __future__ import annotations
@@ -50,16 +52,25 @@ def assign_modes(pred: Tensor, gt: Tensor, mask: Tensor) -> Tensor:
 
 
 def planning_loss(
-    pred: Tensor, logits: Tensor, gt: Tensor, cfg: LossConfig, dt: float, mask: Tensor | None = None
+    pred: Tensor,
+    logits: Tensor,
+    gt: Tensor,
+    cfg: LossConfig,
+    dt: float,
+    mask: Tensor | None = None,
+    winner: Tensor | None = None,
 ) -> dict[str, Tensor]:
     """pred (B, M, H, 3) metres, logits (B, M), gt (B, H, 3) metres (NaN where missing), mask (B, H).
+
+    winner (B,): the mode to train towards the ground truth; None assigns it winner-take-all.
 
     Returns ``total`` and its terms ``classification``, ``regression``, ``velocity``, ``yaw`` (unweighted)
     plus ``winner`` (B,) and ``l2`` (mean planar error of the winner, metres, for logging).
     """
     valid = valid_poses(gt, mask)  # (B, H)
     gt = torch.where(valid.unsqueeze(-1), gt, torch.zeros_like(gt))
-    winner = assign_modes(pred.detach(), gt, valid)
+    if winner is None:
+        winner = assign_modes(pred.detach(), gt, valid)
     best = pred[torch.arange(pred.shape[0], device=pred.device), winner]  # (B, H, 3)
     cls = F.cross_entropy(logits.float(), winner)
     reg = masked_mean(distance(best[..., :2], gt[..., :2], "l1").sum(-1), valid)

@@ -69,3 +69,45 @@ class TrajectoryNormalizer(nn.Module):
         var = (((x - mean) ** 2) * w).sum(0) / (count - 1)
         self.mean.copy_(mean.to(self.mean.dtype))
         self.std.copy_(var.sqrt().clamp_min(min_std).to(self.std.dtype))
+
+
+@torch.no_grad()
+def kmeans_anchors(trajs: Tensor, k: int, iterations: int = 100, seed: int = 0) -> Tensor:
+    """k anchor trajectories (k, H, 3): k-means centres of the complete training futures (N, H, 3).
+
+    Distances are planar (x, y) over all poses, in metres; a centre's yaw is the circular mean of its
+    members'. Initialisation is k-means++ from a fixed seed, so the anchors of a training set are
+    reproducible; with fewer distinct trajectories than k, centres repeat. Centres are ordered by their
+    final pose (forward distance, then lateral offset).
+    """
+    if trajs.ndim != 3 or trajs.shape[-1] != 3:
+        raise ValueError(f"expected trajectories (N, H, 3), got {tuple(trajs.shape)}")
+    complete = trajs[torch.isfinite(trajs).all(dim=(1, 2))].to(torch.float64)
+    if len(complete) == 0:
+        raise ValueError("no complete trajectory to place mode anchors on")
+    x = complete[..., :2].flatten(1)  # (N, 2H)
+    gen = torch.Generator().manual_seed(seed)
+    centres = [x[torch.randint(len(x), (1,), generator=gen)].squeeze(0)]
+    for _ in range(1, k):
+        d2 = torch.cdist(x, torch.stack(centres)).min(dim=1).values ** 2
+        pick = torch.multinomial(d2 / d2.sum(), 1, generator=gen) if d2.sum() > 0 else torch.zeros(1).long()
+        centres.append(x[pick.squeeze(0)])
+    c = torch.stack(centres)  # (k, 2H)
+    assign = torch.cdist(x, c).argmin(dim=1)
+    for _ in range(iterations):
+        for j in range(k):
+            members = assign == j
+            if members.any():  # an empty cluster keeps its centre
+                c[j] = x[members].mean(0)
+        new = torch.cdist(x, c).argmin(dim=1)
+        if torch.equal(new, assign):
+            break
+        assign = new
+    yaw = torch.zeros(k, trajs.shape[1], dtype=torch.float64)
+    nearest = torch.cdist(c, x).argmin(dim=1)  # an empty cluster's centre is a trajectory: take its yaw
+    for j in range(k):
+        members = complete[assign == j, :, 2] if (assign == j).any() else complete[nearest[j], None, :, 2]
+        yaw[j] = torch.atan2(members.sin().mean(0), members.cos().mean(0))
+    anchors = torch.cat((c.unflatten(1, (trajs.shape[1], 2)), yaw.unsqueeze(-1)), dim=-1)  # (k, H, 3)
+    order = sorted(range(k), key=lambda j: (float(anchors[j, -1, 0]), float(anchors[j, -1, 1])))
+    return anchors[order].to(trajs.dtype)

@@ -72,7 +72,7 @@ def inputs(model: DAWN, batch: int = 2, seed: int = 1) -> dict[str, torch.Tensor
     steps = cfg.predictor.target_frames
     return {
         "video": torch.randn(batch, 3, enc.frames, enc.img_height, enc.img_width, generator=g),
-        "ego_status": torch.randn(batch, len(cfg.conditioning.ego_features), generator=g),
+        "ego_status": torch.randn(batch, cfg.conditioning.num_inputs, generator=g),
         "command": torch.randint(0, cfg.conditioning.commands, (batch,), generator=g),
         "trajectory": torch.randn(batch, cfg.trajectory.poses, 3, generator=g) * 2,
         "z_target": torch.randn(

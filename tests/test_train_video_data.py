@@ -94,3 +94,26 @@ def test_workers_deliver_the_batches_of_the_main_process_after_it_decoded_video(
     assert len(serial) == len(parallel) == 5
     for (i0, c0), (i1, c1) in zip(serial, parallel):
         assert torch.equal(i0, i1) and torch.equal(c0, c1)
+
+
+def test_window_targets_append_history_poses_in_the_anchor_frame(synth_dataset):
+    from dawn_data.targets import poses_in_frame
+    from dawn_model.train.windows import find_windows, window_targets
+
+    ds = Dataset(synth_dataset)
+    windows, _ = find_windows(ds, 4, 4)
+    features = ["ego_vx", "ego_yaw_rate"]
+    plain = window_targets(ds, windows, features, 4)
+    with_history = window_targets(ds, windows, features, 4, history_poses=3)
+    assert plain.ego_status.shape == (windows.height, 2)
+    assert with_history.ego_status.shape == (windows.height, 2 + 9)
+    np.testing.assert_array_equal(with_history.ego_status[:, :2], plain.ego_status)
+    np.testing.assert_array_equal(with_history.trajectory, plain.trajectory)
+    frames = ds.scan_frames().collect().sort("log_id", "frame_index")
+    for i in (0, windows.height // 2, windows.height - 1):
+        log, anchor = windows["log_id"][i], int(windows["anchor_frame"][i])
+        pose = frames.filter(frames["log_id"] == log).select("ego_x", "ego_y", "ego_yaw").to_numpy()
+        want = poses_in_frame(*pose[anchor - 3 : anchor].T, *pose[anchor])  # oldest first
+        np.testing.assert_allclose(with_history.ego_status[i, 2:].reshape(3, 3), want, atol=1e-4)
+        # the ego drives forward: the older a pose, the further behind it lies
+        assert want[0, 0] < want[1, 0] < want[2, 0] < 0

@@ -16,14 +16,17 @@ NUM_CONDITION_TOKENS = 2  # [ego status, driving command]
 class ConditionEncoder(nn.Module):
     """c = C(l): ego status (B, E) and driving command (B,) -> condition tokens (B, 2, dim).
 
-    Ego-status entries may be NaN where a source lacks them (nullable columns): such entries are zeroed
+    The ego status is ``cfg.ego_features`` followed by ``cfg.history_poses`` past poses (``num_inputs``
+    values). Entries may be NaN where a source lacks them (nullable columns): such entries are zeroed
     and flagged, so the MLP sees (value / scale, missing) pairs and "unknown" is distinct from "zero".
     """
 
     def __init__(self, cfg: ConditioningConfig, dim: int) -> None:
         super().__init__()
-        self.num_features = len(cfg.ego_features)
-        self.register_buffer("ego_scale", torch.tensor(cfg.ego_scale, dtype=torch.float32), persistent=False)
+        self.num_features = cfg.num_inputs
+        self.register_buffer(
+            "ego_scale", torch.tensor(cfg.input_scale, dtype=torch.float32), persistent=False
+        )
         self.ego = MLP(2 * self.num_features, dim, dim)
         self.command = nn.Embedding(cfg.commands, dim)
         self.kind = nn.Parameter(torch.zeros(NUM_CONDITION_TOKENS, dim))

@@ -93,9 +93,8 @@ class LatentStageTask(Task):
             windows, _ = find_windows(ds, history, future, stride)
             windows = select_split(windows, split)
         self.windows = windows
-        self.targets = window_targets(
-            ds, windows, pipeline.model.conditioning.ego_features, pipeline.data.poses
-        )
+        cond = pipeline.model.conditioning
+        self.targets = window_targets(ds, windows, cond.ego_features, pipeline.data.poses, cond.history_poses)
         self.dataset_root = ds.root
         if self.cache is not None:
             self.dataset = CachedWindows(self.cache, positions, self.targets, self.arrays)
@@ -189,14 +188,14 @@ class LatentStageTask(Task):
         return self.forward_inputs(targets, latents, step_generator(seed, step, env.rank))
 
     def fit_normalizer(self) -> None:
-        """Per-pose trajectory statistics of the training windows (a fresh start; resume restores them).
+        """Fit the trajectory normaliser and mode anchors to the training windows (resume restores them).
 
         A corpus without enough future poses (fewer than two per horizon step) keeps the configured
         statistics of [model.trajectory]."""
         traj = torch.from_numpy(self.targets.trajectory)
         valid = torch.isfinite(traj).all(-1).sum(0)  # (H,) windows with each pose
         if int(valid.min()) >= 2:
-            self.model.normalizer.fit(traj)
+            self.model.fit_trajectories(traj)
 
     def teacher_state(self) -> dict[str, Tensor]:
         return dict(self.teacher_tensors)

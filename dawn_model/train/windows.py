@@ -15,7 +15,7 @@ import polars as pl
 from dawn_data.commands import UNKNOWN
 from dawn_data.dataset import Dataset
 from dawn_data.errors import DawnDataError
-from dawn_data.targets import future_trajectory
+from dawn_data.targets import future_trajectory, poses_in_frame
 
 _INDEX_NAME = re.compile(r"^windows-h(\d+)-f(\d+)-s(\d+)\.parquet$")
 
@@ -58,7 +58,9 @@ def select_split(windows: pl.DataFrame, split: str | None) -> pl.DataFrame:
 class WindowTargets:
     """Per-window conditions and planning targets, row i belonging to window i of the table given."""
 
-    ego_status: np.ndarray  # (N, E) float32 at the anchor frame; NaN where the source has no value
+    # (N, E + 3 P) float32: the features at the anchor frame, then P past poses (x, y, yaw) in the anchor's
+    # ego frame, oldest first; NaN where the source has no value or the log starts too late
+    ego_status: np.ndarray
     command: np.ndarray  # (N,) int64 driving command at the anchor (UNKNOWN when missing)
     trajectory: np.ndarray  # (N, H, 3) float32 future (x, y, yaw) in the anchor's ego frame
 
@@ -71,16 +73,17 @@ class WindowTargets:
 
 
 def window_targets(
-    dataset: Dataset, windows: pl.DataFrame, ego_features: list[str], poses: int
+    dataset: Dataset, windows: pl.DataFrame, ego_features: list[str], poses: int, history_poses: int = 0
 ) -> WindowTargets:
-    """Read the anchor conditions and the next ``poses`` ego poses of every window."""
+    """Anchor conditions, ``history_poses`` past poses and the next ``poses`` poses of every window."""
     cols = ["log_id", "frame_index", "ego_x", "ego_y", "ego_yaw", "driving_command", *ego_features]
     missing = [c for c in ego_features if c not in dataset.scan_frames().collect_schema().names()]
     if missing:
         raise DawnDataError(dataset.root, f"frames table has no ego feature column(s) {missing}")
     frames = dataset.scan_frames().select(cols).collect().sort("log_id", "frame_index")
     n = windows.height
-    ego = np.full((n, len(ego_features)), np.nan, dtype=np.float32)
+    e = len(ego_features)
+    ego = np.full((n, e + 3 * history_poses), np.nan, dtype=np.float32)
     command = np.full(n, UNKNOWN, dtype=np.int64)
     traj = np.full((n, poses, 3), np.nan, dtype=np.float32)
     logs = {k[0]: part for k, part in frames.group_by("log_id", maintain_order=True)}
@@ -96,7 +99,13 @@ def window_targets(
             pose = part.select("ego_x", "ego_y", "ego_yaw").to_numpy()
             feats = part.select(ego_features).to_numpy().astype(np.float32)  # nulls become NaN
             cmds = part["driving_command"].fill_null(UNKNOWN).to_numpy().astype(np.int64)
-        ego[i] = feats[anchor]
+        ego[i, :e] = feats[anchor]
+        if history_poses:
+            past = np.arange(int(anchor) - history_poses, int(anchor))
+            have = past >= 0
+            rel = np.full((history_poses, 3), np.nan, dtype=np.float32)
+            rel[have] = poses_in_frame(*pose[past[have]].T, *pose[anchor])
+            ego[i, e:] = rel.reshape(-1)
         command[i] = cmds[anchor]
         n_future = min(poses, len(pose) - 1 - int(anchor))
         if n_future > 0:
