@@ -90,6 +90,9 @@ class DenoiserConfig:
     # training futures, noised to the diffusion's truncation) and is trained towards the ground truth when
     # its anchor is the nearest; False: every mode starts from pure noise and is assigned winner-take-all
     anchors: bool = False
+    # where a refinement solve starts: the anchors (like the proposal) or the previous hypothesis a_k noised
+    # to the truncation, so that each round corrects the last one (meant for truncated diffusion)
+    refine_start: Literal["anchors", "hypothesis"] = "anchors"
 
     def __post_init__(self) -> None:
         _positive(self, "dim", "depth", "heads", "mlp_ratio", "modes", "refine_queries")

@@ -10,9 +10,10 @@ Inference (the paper's Algorithm "DAWN Inference"):
     tau = H(a_K)
 
 Every G call is a full DPM-Solver++ solve over M modes at once, from Gaussian noise or, with mode anchors
-([model.denoiser] anchors), from each mode's anchor trajectory noised to the diffusion's truncation. a_k is
-the denoised trajectory set of round k (normalised, (B, M, H, 3)) together with the action states it was
-decoded from.
+([model.denoiser] anchors), from each mode's anchor trajectory noised to the diffusion's truncation (a
+refinement with ``refine_start = "hypothesis"`` starts from a_k instead, so each round corrects the
+last). a_k is the denoised trajectory set of round k (normalised, (B, M, H, 3)) together with the action
+states it was decoded from.
 With ``rollout_modes = "all"`` each mode gets its own world rollout and its refinement tokens read only
 their own world; with ``"best"`` only the top-scoring mode is rolled out and its world is shared.
 
@@ -118,8 +119,13 @@ class DAWN(nn.Module):
         if self.cfg.denoiser.anchors:
             self.anchors.copy_(kmeans_anchors(trajs, self.cfg.denoiser.modes).to(self.anchors))
 
-    def mode_prior(self, batch: int) -> Tensor | None:
-        """Normalised anchors (B, M, H, 3) every solve and training step starts from; None without anchors."""
+    def mode_prior(self, batch: int, hypothesis: Tensor | None = None) -> Tensor | None:
+        """Normalised trajectories (B, M, H, 3) a solve or training step starts from; None: pure noise.
+
+        The anchors, or in refinement with ``refine_start = "hypothesis"`` the previous hypothesis a_k.
+        """
+        if hypothesis is not None and self.cfg.denoiser.refine_start == "hypothesis":
+            return hypothesis
         if not self.cfg.denoiser.anchors:
             return None
         return self.normalizer.normalize(self.anchors).unsqueeze(0).expand(batch, -1, -1, -1)
@@ -161,7 +167,7 @@ class DAWN(nn.Module):
             return poses
 
         noise = _noise((b, denoiser.modes, denoiser.poses, 3), c.device, generator)
-        x0 = self.diffusion.sample(model_fn, self.diffusion.initial(noise, self.mode_prior(b)))
+        x0 = self.diffusion.sample(model_fn, self.diffusion.initial(noise, self.mode_prior(b, hypothesis)))
         return ActionState(trajectory=x0, logits=last["logits"].float(), states=last["states"])
 
     def decode(self, state: ActionState) -> tuple[Tensor, Tensor]:
@@ -297,7 +303,7 @@ class DAWN(nn.Module):
         b = x0.shape[0]
         t = self.diffusion.sample_timesteps(b, x0.device, generator)
         noise = _noise((b, denoiser.modes, *x0.shape[1:]), x0.device, generator)
-        prior = self.mode_prior(b)
+        prior = self.mode_prior(b, hypothesis)
         start = x0.unsqueeze(1).expand_as(noise) if prior is None else prior.to(noise.dtype)
         x_t = self.diffusion.add_noise(start, noise, t)
         poses, logits = head(denoiser(x_t, t, c, kv, role, hypothesis))

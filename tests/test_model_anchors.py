@@ -149,3 +149,31 @@ def test_anchored_stage4_classifier_learns_the_maneuver() -> None:
     assert (plan.scores.argmax(-1) == label).float().mean() == 1.0
     err = (plan.trajectory[..., :2] - trajs[..., :2]).norm(dim=-1).mean()
     assert float(err) < 0.3, f"planned maneuvers are {float(err):.2f} m off"
+
+
+@pytest.mark.parametrize("refine_start", ["anchors", "hypothesis"])
+def test_refinement_starts_from_the_anchors_or_the_previous_hypothesis(refine_start: str) -> None:
+    model = tiny_model(
+        denoiser={"anchors": True, "refine_start": refine_start},
+        diffusion={"truncation": 0.1},
+        interaction={"rounds": 2},
+    )
+    model.fit_trajectories(_corpus()[0])
+    starts: list[torch.Tensor | None] = []
+    initial = model.diffusion.initial
+
+    def spy(noise: torch.Tensor, prior: torch.Tensor | None = None) -> torch.Tensor:
+        starts.append(None if prior is None else prior.clone())
+        return initial(noise, prior)
+
+    model.diffusion.initial = spy
+    x = inputs(model, batch=2)
+    out = model.plan(x["video"], x["ego_status"], x["command"], generator=torch.Generator().manual_seed(0))
+    anchors = model.mode_prior(2)
+    assert len(starts) == 3  # the proposal and two refinements
+    torch.testing.assert_close(starts[0], anchors)
+    for k in (1, 2):
+        if refine_start == "anchors":
+            torch.testing.assert_close(starts[k], anchors)
+        else:  # round k starts from a_{k-1}, the normalised trajectories of the previous solve
+            torch.testing.assert_close(model.normalizer.denormalize(starts[k]), out.hypotheses[k - 1])

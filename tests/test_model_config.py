@@ -108,6 +108,7 @@ def test_unknown_section_is_named(tmp_path: Path) -> None:
         ('[model.interaction]\nrollout_modes = "some"\n', "model.interaction.rollout_modes: expected one of"),
         ("[model.resampler]\nnum_latents = 0\n", "num_latents = 0 must be positive"),
         ("[model.encoder]\ndim = 30\nheads = 4\n", "[model.encoder] encoder dim 30 is not a multiple"),
+        ('[model.denoiser]\nrefine_start = "prompt"\n', "model.denoiser.refine_start: expected one of"),
         ("[model.diffusion]\ntruncation = 1.5\n", "truncation = 1.5 must lie in (0, 1]"),
         ("[model.diffusion]\ntruncation = 0.002\n", "exceeds the 2 timesteps in use"),
         ("[model.conditioning]\nhistory_poses = 4\n", "history_poses = 4 must be below the 4 context frames"),

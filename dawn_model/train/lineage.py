@@ -28,6 +28,7 @@ def _comparable(cfg: ModelConfig) -> dict[str, Any]:
     # runtime switches that do not change any tensor
     for section, key in (("encoder", "checkpointing"), ("predictor", "checkpointing")):
         d[section].pop(key, None)
+    d["denoiser"].pop("refine_start", None)  # where a solve starts, not a weight
     d.pop("interaction", None)
     d.pop("loss", None)
     d.pop("diffusion", None)
