@@ -90,9 +90,9 @@ def test_stage4_joint_loss_falls_and_plans(resampler_cache, stage3_run, stage4_r
     from dawn_data.latent_cache import LatentCache
     from dawn_model.serialization import load_model
 
-    # the total falls less than its parts: the mode classification term stays near log(modes) while
-    # every mode is trained from the same noised ground truth
     assert first_last_ratio(stage4_run) < 0.75
+    # with mode anchors the scores have a target to learn: the nearest anchor's mode
+    assert first_last_ratio(stage4_run, "classification") < 0.8
     assert first_last_ratio(stage4_run, "l2") < 0.5  # metres, winner mode of the last round
     assert first_last_ratio(stage4_run, "world") < 0.5
     s3, s4 = _weights(stage3_run), _weights(stage4_run)
@@ -104,7 +104,10 @@ def test_stage4_joint_loss_falls_and_plans(resampler_cache, stage3_run, stage4_r
     cache = LatentCache(resampler_cache)
     z = torch.from_numpy(cache.read("z", [0, 1]))
     out = model.plan_from_latents(
-        z, torch.zeros(2, 5), torch.ones(2, dtype=torch.long), generator=torch.Generator().manual_seed(0)
+        z,
+        torch.zeros(2, 5 + 3 * 2),
+        torch.ones(2, dtype=torch.long),
+        generator=torch.Generator().manual_seed(0),
     )
     assert out.trajectory.shape == (2, 4, 3) and torch.isfinite(out.trajectory).all()
     # a trained planner drives forward: x grows along the horizon
