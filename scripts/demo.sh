@@ -6,7 +6,7 @@
 #   eval:  PDMS (re-implementation) and nuScenes open-loop metrics beside the baselines, ablations, pictures
 set -euo pipefail
 OUT=${DEMO_OUT:-demo_out}
-LOGS=${DEMO_LOGS:-16}
+LOGS=${DEMO_LOGS:-40}
 SECONDS_PER_LOG=${DEMO_SECONDS:-20}
 PIPELINE=${DEMO_PIPELINE:-pipelines/demo.toml}
 WORKERS=${DEMO_WORKERS:-2}
@@ -56,7 +56,7 @@ dawn-model eval --checkpoint "$RUNS/stage4" --data "$DATA" --protocol navsim --o
 dawn-model eval --checkpoint "$RUNS/stage4" --data "$DATA" --protocol nuscenes --out "$OUT/report-nuscenes"
 
 step "ablations (rounds, rollout horizon, coupling) and pictures"
-dawn-model ablate --checkpoint "$RUNS/stage4" --data "$DATA" --protocol navsim --out "$OUT/ablation" --limit 48
+dawn-model ablate --checkpoint "$RUNS/stage4" --data "$DATA" --protocol navsim --out "$OUT/ablation" --limit 32
 dawn-model visualize --checkpoint "$RUNS/stage4" --data "$DATA" --out "$OUT/pictures" --windows 6 --no-rounds-plot
 cat "$OUT/report-navsim.md" "$OUT/report-nuscenes.md" "$OUT/ablation/ablation.md" > "$OUT/report.md"
 step "done: $OUT/report.md, $OUT/pictures/, $OUT/ablation/rounds.png"
