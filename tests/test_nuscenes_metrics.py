@@ -7,7 +7,8 @@ import numpy as np
 import pytest
 
 from dawn_model.eval import nuscenes_metrics as nm
-from dawn_model.eval.scenes import Boxes, Scene
+from dawn_model.eval.scenes import Scene
+from tests.scene_fixtures import boxes, scene
 
 
 def grid_with(boxes: list[tuple[float, float, float, float, float]], steps: int = 6) -> np.ndarray:
@@ -132,29 +133,9 @@ def test_l2_in_both_conventions():
     assert out["stp3/L2@avg"] == pytest.approx(0.375)
 
 
-def scene_with_boxes(future: np.ndarray, boxes: list[tuple[str, str, tuple]]) -> Scene:
+def scene_with_boxes(future: np.ndarray, rows: list[tuple[str, str, tuple]]) -> Scene:
     """A window whose boxes (track, category, (x, y, yaw, length, width)) stand still at every frame."""
-    frame = Boxes(
-        np.array([b[0] for b in boxes], dtype=object),
-        np.array([b[1] for b in boxes], dtype=object),
-        np.array([[*b[2], 0.0, 0.0] for b in boxes], dtype=np.float64).reshape(-1, 7),
-    )
-    return Scene(
-        window_id="w/00003",
-        log_id="w",
-        anchor_frame=3,
-        dt=0.5,
-        history=np.zeros((4, 3)),
-        future=future,
-        velocity=np.zeros(2),
-        acceleration=np.zeros(2),
-        yaw_rate=0.0,
-        command=1,
-        agents=[frame] * (len(future) + 1),
-        maps={},
-        route=np.zeros((1, 3)),
-        speeds=np.zeros(4 + len(future)),
-    )
+    return scene(future, [boxes(rows)] * (len(future) + 1))
 
 
 def test_evaluate_from_scenes_draws_road_users_only():
@@ -168,3 +149,104 @@ def test_evaluate_from_scenes_draws_road_users_only():
     assert out["uniad/L2@1s"] == pytest.approx(2.0)
     with pytest.raises(ValueError):
         nm.evaluate_nuscenes(np.stack([THROUGH]), scenes)
+
+
+@pytest.mark.parametrize(
+    "category,geometric,stp3,uniad",
+    [
+        ("vehicle.car", True, True, True),
+        ("vehicle.bus.rigid", True, True, True),
+        ("vehicle.bicycle", True, True, True),
+        ("vehicle.emergency.police", True, True, False),  # no mmdet3d class: UniAD does not draw it
+        ("human.pedestrian.adult", True, True, False),
+        ("human.pedestrian.stroller", True, True, False),
+        ("animal", False, False, False),
+        ("movable_object.barrier", False, False, False),
+        ("static_object.bicycle_rack", False, False, False),
+        ("vehicle", True, True, True),  # NAVSIM / nuPlan names
+        ("bicycle", True, True, True),
+        ("pedestrian", True, True, False),
+        ("traffic_cone", False, False, False),
+        ("generic_object", False, False, False),
+    ],
+)
+def test_each_mode_draws_its_reference_classes(category, geometric, stp3, uniad):
+    assert [nm.AGENT_CLASSES[m](category) for m in nm.COLLISION_MODES] == [geometric, stp3, uniad]
+
+
+def test_reference_rasterisation_marks_the_rounded_corners_cells():
+    # a 4 m x 2 m box at x = 10: corners x 8 .. 12 -> cells 116 .. 124, y -1 .. 1 -> 98 .. 102, ends included
+    for mode, (rows, cols) in {"stp3": ((116, 124), (98, 102)), "uniad": ((116, 124), (98, 102))}.items():
+        grid = np.zeros((1, 1, 200, 200), dtype=np.uint8)
+        nm.rasterize_reference(grid, np.array([0]), np.array([0]), np.array([PARKED]), mode)
+        r, c = np.nonzero(grid[0, 0])
+        assert grid.sum() == 45 and (r.min(), r.max()) == rows and (c.min(), c.max()) == cols
+    # off-centre to the left (y = +3): ST-P3's columns run to the left, UniAD's to the right
+    left = (10.0, 3.0, 0.0, 4.0, 2.0)
+    for mode, cols in {"stp3": (104, 108), "uniad": (92, 96)}.items():
+        grid = np.zeros((1, 1, 200, 200), dtype=np.uint8)
+        nm.rasterize_reference(grid, np.array([0]), np.array([0]), np.array([left]), mode)
+        c = np.nonzero(grid[0, 0])[1]
+        assert (c.min(), c.max()) == cols
+
+
+def test_reference_lookup_truncates_and_clamps():
+    occ = np.zeros((1, 6, 200, 200), dtype=np.uint8)
+    occ[0, :, 0, :] = 1  # the rearmost row of cells
+    far_back = np.zeros((1, 6, 3))
+    far_back[0, :, 0] = -80.0  # off the grid: the references clamp onto the border row
+    assert nm.reference_collisions(far_back, occ, "uniad").all()
+    assert not nm.box_collisions(far_back, occ.astype(bool)).any()  # geometric: off-grid is free
+    # cell 120 stands for x = 10.0 in the rasteriser (vertex 2 (x + 50)); the lookup reads it from a
+    # footprint point p with int(2 (p + 49.75)) = 120, p in [10.25, 10.75): 0.25-0.75 m ahead of it.
+    # The front point is p = x + 2.25, the rear one x - 1.25: the plan hits for x in [8, 12).
+    occ = np.zeros((1, 6, 200, 200), dtype=np.uint8)
+    occ[0, :, 120, 98:102] = 1
+    poses = np.zeros((1, 6, 3))
+    poses[0, :, 0] = [7.99, 8.0, 8.49, 11.99, 12.0, 7.0]
+    np.testing.assert_array_equal(nm.reference_collisions(poses, occ, "stp3")[0], [0, 1, 1, 1, 0, 0])
+
+
+def partial_scene(n_future: int, boxes: list[tuple[str, str, tuple]]) -> Scene:
+    """A window recorded BESIDE the car whose log ends n_future frames after the anchor (NaN rows past it)."""
+    future = np.full((6, 3), np.nan)
+    future[:n_future] = BESIDE[:n_future]
+    scene = scene_with_boxes(future, boxes)
+    scene.agents = scene.agents[: n_future + 1]
+    return scene
+
+
+def test_partial_futures_drop_or_are_masked():
+    car = [("car", "vehicle.car", PARKED)]
+    scenes = [partial_scene(6, car), partial_scene(3, car), partial_scene(0, car)]
+    assert [nm.valid_steps(s) for s in scenes] == [6, 3, 0]
+    assert nm.samples_kept(scenes) == {"drop": 1, "uniad": 3}
+    plan = np.stack([THROUGH] * 3)  # 2 m right of the recorded path, through the car from step 3
+    drop = nm.evaluate_nuscenes(plan, scenes, partial_futures="drop")
+    uniad = nm.evaluate_nuscenes(plan, scenes, partial_futures="uniad")
+    assert drop["samples"] == 1 and uniad["samples"] == 3 and uniad["missing_steps"] == 3 + 6
+    assert drop["missing_steps"] == 0 and drop["uniad/L2@1s"] == pytest.approx(2.0)
+    # missing steps add zero L2 and every kept window counts in the denominator
+    assert uniad["uniad/L2@1s"] == pytest.approx(2 * 2.0 / 3)  # step 2: two windows recorded
+    assert uniad["uniad/L2@3s"] == pytest.approx(2.0 / 3)  # step 6: one
+    assert drop["uniad/Col@2s"] == pytest.approx(100.0) and drop["uniad/Col@3s"] == pytest.approx(100.0)
+    # per step over the 3 windows: 0, 0, 2/3 (step 3 is recorded in two), 1/3, 1/3, 1/3
+    assert uniad["uniad/Col@1s"] == 0.0
+    assert uniad["uniad/Col@2s"] == pytest.approx(100.0 / 3)
+    assert uniad["stp3/Col@2s"] == pytest.approx(25.0)
+    with pytest.raises(ValueError, match="6 recorded future poses"):
+        nm.evaluate_nuscenes(plan[1:], scenes[1:], partial_futures="drop")
+
+
+def test_modes_side_by_side_and_bad_modes():
+    scenes = [scene_with_boxes(BESIDE, [("car", "vehicle.car", PARKED)])]
+    out = nm.evaluate_nuscenes_modes(THROUGH[None], scenes, ("geometric", "uniad"))
+    assert out["uniad/Col@3s"] == 100.0 and "uniad/Col@3s [uniad]" in out and "uniad/L2@3s [uniad]" not in out
+    geometric = nm.evaluate_nuscenes(THROUGH[None], scenes)
+    assert {k: out[k] for k in geometric} == geometric
+    with pytest.raises(ValueError, match="collision mode"):
+        nm.evaluate_nuscenes(THROUGH[None], scenes, collision="vad")
+    with pytest.raises(ValueError, match="partial-futures"):
+        nm.evaluate_nuscenes(THROUGH[None], scenes, partial_futures="keep")
+    with pytest.raises(ValueError, match="yaw"):
+        nm.PlanningMetric(yaw_aware=True, collision="stp3")
