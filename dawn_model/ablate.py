@@ -43,15 +43,24 @@ class Ablation:
     """Scores interaction settings of one model on one set of windows, encoding each window once."""
 
     def __init__(
-        self, model: DAWN, data: EvalWindows, protocol: str, seed: int = 0, latency_repeats: int = 3
+        self,
+        model: DAWN,
+        data: EvalWindows,
+        protocol: str,
+        seed: int = 0,
+        latency_repeats: int = 3,
+        metric_options: dict[str, Any] | None = None,
     ):
         self.model, self.data, self.protocol, self.seed = model, data, protocol, seed
         self.latency_repeats = latency_repeats
+        self.metric_options = metric_options or {}  # score's protocol options (nuScenes collision mode)
         self.z, self.c = encode_windows(model, data)
 
     def run(self, latency: bool = True, **options: Any) -> dict[str, float]:
         plans = plan_windows(self.model, self.z, self.c, seed=self.seed, **options)
-        row = dict(score(self.protocol, {"m": plans.trajectory}, self.data.scenes)["m"])
+        row = dict(
+            score(self.protocol, {"m": plans.trajectory}, self.data.scenes, **self.metric_options)["m"]
+        )
         if latency:
             row["Lat. (ms)"] = plan_latency_ms(self.model, self.data, self.latency_repeats, **options)
         return row
@@ -66,9 +75,10 @@ def run_ablations(
     model_64: DAWN | None = None,
     seed: int = 0,
     progress=None,
+    metric_options: dict[str, Any] | None = None,
 ) -> dict[str, dict[str, dict[str, float]]]:
     """{table name: {row label: {column: value}}}."""
-    ab = Ablation(model, data, protocol, seed)
+    ab = Ablation(model, data, protocol, seed, metric_options=metric_options)
     tick = progress or (lambda label: None)
     tables: dict[str, dict[str, dict[str, float]]] = {
         "rounds": {},
@@ -96,7 +106,7 @@ def run_ablations(
     tables["tokens"][str(model.cfg.resampler.num_latents)] = tables["coupling"]["DAWN"]
     if model_64 is not None:
         tables["tokens"][str(model_64.cfg.resampler.num_latents)] = Ablation(
-            model_64, data, protocol, seed
+            model_64, data, protocol, seed, metric_options=metric_options
         ).run()
     return tables
 

@@ -104,6 +104,36 @@ def _splits(text: str) -> list[str]:
     return splits
 
 
+COLLISION_HELP = (
+    "nuScenes collision check: geometric (the true box footprints), stp3 or uniad (that reference's "
+    "agent classes, cv2 rasterisation and grid lookup, exactly, to compare with its published tables). "
+    "A comma-separated list, e.g. geometric,uniad, reports each mode side by side; the first one "
+    "fills the plain columns."
+)
+PARTIAL_FUTURES_HELP = (
+    "nuScenes windows whose log ends less than 3 s after the anchor: drop them (ST-P3, VAD) or keep "
+    "them as uniad does (missing steps add no L2 and no collision, but each window counts)."
+)
+
+
+def _nuscenes_options(protocol: str, collision: str, partial_futures: str, several: bool = True) -> dict:
+    """Validated {collision: [modes], partial_futures} for the score of the nuScenes protocol."""
+    from dawn_model.eval.nuscenes_metrics import COLLISION_MODES, PARTIAL_FUTURES
+
+    modes = [m.strip() for m in collision.split(",") if m.strip()]
+    if not modes or any(m not in COLLISION_MODES for m in modes) or len(set(modes)) != len(modes):
+        raise typer.BadParameter(
+            f"--collision takes {', '.join(COLLISION_MODES)} (comma-separated, each once); got {collision!r}"
+        )
+    if len(modes) > 1 and not several:
+        raise typer.BadParameter("--collision takes one mode here")
+    if partial_futures not in PARTIAL_FUTURES:
+        raise typer.BadParameter(f"--partial-futures must be {' or '.join(PARTIAL_FUTURES)}")
+    if protocol != "nuscenes" and (modes != ["geometric"] or partial_futures != "drop"):
+        raise typer.BadParameter("--collision and --partial-futures apply to --protocol nuscenes")
+    return {"collision": modes, "partial_futures": partial_futures}
+
+
 def _interaction_options(rounds: int | None, rollout: float | None, ablate: str | None) -> dict:
     options: dict = {}
     if rounds is not None:
@@ -155,10 +185,12 @@ def eval_command(
     mlp_epochs: int = typer.Option(300, "--mlp-epochs", min=1, help="Training epochs of the ego-status MLP."),
     device: Optional[str] = typer.Option(None, "--device", help="cpu or cuda (default: GPU if any)."),
     seed: int = typer.Option(0, "--seed", help="Seed of the diffusion noise and the MLP baseline."),
+    collision: str = typer.Option("geometric", "--collision", help=COLLISION_HELP),
+    partial_futures: str = typer.Option("drop", "--partial-futures", help=PARTIAL_FUTURES_HELP),
 ) -> None:
     """Evaluate DAWN on held-out windows beside constant velocity and the ego-status MLP."""
     from dawn_data.dataset import Dataset
-    from dawn_model.eval.report import write_report
+    from dawn_model.eval.report import nuscenes_report, write_report
     from dawn_model.evaluate import (
         baselines,
         encode_windows,
@@ -171,9 +203,11 @@ def eval_command(
 
     if protocol not in ("nuscenes", "navsim"):
         raise typer.BadParameter("--protocol must be nuscenes or navsim")
+    metric_options = _nuscenes_options(protocol, collision, partial_futures)
     options = _interaction_options(rounds, rollout, ablate)
     model, ckpt_path = load_dawn(checkpoint, _device(device))
-    windows = eval_windows(Dataset(data), model, _splits(split), limit=limit)
+    nuscenes = protocol == "nuscenes"
+    windows = eval_windows(Dataset(data), model, _splits(split), limit=limit, partial_futures=nuscenes)
     typer.echo(
         f"evaluating {len(windows)} windows of {data} ({split}) under the {protocol} protocol", err=True
     )
@@ -184,19 +218,20 @@ def eval_command(
         # K = 0 is the proposal a_0, which no interaction switch touches.
         plans[PROPOSAL_LABEL] = plan_windows(model, z, c, seed=seed, rounds=0).trajectory
     plans.update(baselines(windows, protocol, epochs=mlp_epochs, seed=seed))
-    results = score_plans(protocol, plans, windows.scenes)
+    results = score_plans(protocol, plans, windows.scenes, **(metric_options if nuscenes else {}))
     results[label]["Lat. (ms)"] = plan_latency_ms(model, windows, **options)
-    title = "PDMS (re-implementation)" if protocol == "navsim" else "nuScenes open-loop planning"
     out = out or ckpt_path.parent / f"eval-{protocol}"
     notes = [
         f"{len(windows)} windows of splits {split} of {data}; checkpoint {ckpt_path}",
         "Latency: median ms to plan one window from its clip (encoder included), batch 1.",
     ]
-    if protocol == "navsim":
+    report: dict = {"title": "PDMS (re-implementation)", "notes": notes, "meta": {"protocol": protocol}}
+    if nuscenes:
+        report = nuscenes_report(results, windows.scenes, notes=notes, **metric_options)
+    else:
         notes.append("PDM score re-implemented on the unified schema, not NAVSIM's simulator (eval/pdms.py).")
-    json_path, md_path = write_report(
-        results, out, title=title, notes=notes, meta={"protocol": protocol, **options}
-    )
+    report["meta"].update(options)
+    json_path, md_path = write_report(results, out, **report)
     typer.echo(md_path.read_text(encoding="utf-8"))
     typer.echo(f"wrote {json_path} and {md_path}", err=True)
 
@@ -222,6 +257,10 @@ def ablate(
     max_rounds: int = typer.Option(6, "--max-rounds", min=0, help="Rounds table from K = 0 to this."),
     device: Optional[str] = typer.Option(None, "--device", help="cpu or cuda (default: GPU if any)."),
     seed: int = typer.Option(0, "--seed", help="Seed of the diffusion noise."),
+    collision: str = typer.Option(
+        "geometric", "--collision", help="nuScenes collision mode (one of eval's)."
+    ),
+    partial_futures: str = typer.Option("drop", "--partial-futures", help=PARTIAL_FUTURES_HELP),
 ) -> None:
     """The seed's ablation tables: rounds, rollout horizon, coupling directions, resampler tokens."""
     import json
@@ -235,10 +274,14 @@ def ablate(
 
     if protocol not in ("nuscenes", "navsim"):
         raise typer.BadParameter("--protocol must be nuscenes or navsim")
+    nuscenes = protocol == "nuscenes"
+    metric_options = _nuscenes_options(protocol, collision, partial_futures, several=False)
     dev = _device(device)
     model, ckpt_path = load_dawn(checkpoint, dev)
     model_64 = load_dawn(checkpoint_64, dev)[0] if checkpoint_64 else None
-    windows = eval_windows(Dataset(data), model, _splits(split), limit=limit, with_train=False)
+    windows = eval_windows(
+        Dataset(data), model, _splits(split), limit=limit, with_train=False, partial_futures=nuscenes
+    )
     bar = tqdm(desc="ablate", total=max_rounds + 1 + 5 + 2, unit="setting")
 
     def progress(label: str) -> None:
@@ -253,11 +296,13 @@ def ablate(
         model_64=model_64,
         seed=seed,
         progress=progress,
+        metric_options=metric_options if nuscenes else None,
     )
     bar.close()
     out = out or ckpt_path.parent / f"ablation-{protocol}"
     out.mkdir(parents=True, exist_ok=True)
-    text = f"# DAWN ablations ({protocol}, {len(windows)} windows)\n\n" + markdown_tables(
+    setting = f"collision {collision}, partial futures {partial_futures}, " if nuscenes else ""
+    text = f"# DAWN ablations ({protocol}, {setting}{len(windows)} windows)\n\n" + markdown_tables(
         tables, protocol, model.cfg.trajectory.poses * model.cfg.trajectory.dt
     )
     tmp = out / ".ablation.md.tmp"

@@ -18,9 +18,10 @@ import torch
 
 from dawn_data.dataset import Dataset
 from dawn_data.errors import DawnDataError
+from dawn_data.windows import GAP_FACTOR, windows_for_log
 from dawn_model.dawn import DAWN
 from dawn_model.eval.baselines import baseline_predictions
-from dawn_model.eval.nuscenes_metrics import evaluate_nuscenes
+from dawn_model.eval.nuscenes_metrics import evaluate_nuscenes_modes
 from dawn_model.eval.pdms import evaluate_pdms
 from dawn_model.eval.scenes import Scene, load_scenes
 from dawn_model.serialization import read_config
@@ -61,17 +62,60 @@ class EvalWindows:
         return self.windows.height
 
 
+def partial_future_windows(
+    dataset: Dataset, windows: pl.DataFrame, history: int, future: int, stride: int
+) -> pl.DataFrame:
+    """The windows the index leaves out because their log ends (or its frames stop being consecutive)
+    fewer than `future` frames after the anchor: the index's columns, last_frame the last frame there is.
+
+    Anchors follow the index's stride and need their whole history, as every window does.
+    """
+    frames = dataset.scan_frames().select("log_id", "frame_index", "timestamp_us").collect()
+    splits = dict(zip(dataset.logs["log_id"].to_list(), dataset.logs["split"].to_list()))
+    indexed = set(zip(windows["log_id"].to_list(), windows["anchor_frame"].to_list()))
+    rows: dict[str, list] = {c: [] for c in windows.columns}
+    for (log_id,), part in frames.sort("log_id", "frame_index").group_by("log_id", maintain_order=True):
+        t_us = part["timestamp_us"].to_numpy()
+        step_ok = np.diff(t_us.astype(np.int64)) <= GAP_FACTOR * 1e6 / dataset.fps  # frame k -> k + 1
+        for anchor in windows_for_log(t_us, dataset.fps, history, 0, stride):
+            if (log_id, anchor) in indexed:
+                continue
+            last = anchor
+            while last < min(len(t_us) - 1, anchor + future) and step_ok[last]:
+                last += 1
+            row = {
+                "window_id": f"{log_id}/{anchor:05d}",
+                "log_id": log_id,
+                "anchor_frame": anchor,
+                "first_frame": anchor - history + 1,
+                "last_frame": last,
+                "split": splits[log_id],
+            }
+            for c in rows:
+                rows[c].append(row[c])
+    return pl.DataFrame(rows, schema=windows.schema)
+
+
 def eval_windows(
     dataset: Dataset,
     model: DAWN,
     splits: Sequence[str] = EVAL_SPLITS,
     limit: int | None = None,
     with_train: bool = True,
+    partial_futures: bool = False,
 ) -> EvalWindows:
-    """Windows of `splits` (every `len // limit`-th one when limited), their scenes and conditions."""
+    """Windows of `splits` (every `len // limit`-th one when limited), their scenes and conditions.
+
+    partial_futures: also the windows whose log ends before their future does (the nuScenes
+    protocol decides what to do with them); their scenes have NaN future poses past the log's end
+    and boxes for the frames there are.
+    """
     cfg = model.cfg
     history, future = cfg.encoder.frames, cfg.predictor.target_frames
     windows, stride = find_windows(dataset, history, future)
+    if partial_futures:
+        extra = partial_future_windows(dataset, windows, history, future, stride)
+        windows = pl.concat([windows, extra]).sort("log_id", "anchor_frame")
     held_out = windows.filter(pl.col("split").is_in(list(splits)))
     if held_out.height == 0:
         raise DawnDataError(
@@ -81,9 +125,14 @@ def eval_windows(
         picks = np.linspace(0, held_out.height - 1, limit).round().astype(int)
         held_out = held_out[picks.tolist()]
     ids = held_out["window_id"].to_list()
-    scenes = load_scenes(dataset, window_ids=ids, history=history, future=future, stride=stride)
+    scenes = load_scenes(
+        dataset, window_ids=ids, history=history, future=future, stride=stride, windows=held_out
+    )
     by_id = {s.window_id: s for s in scenes}
     scenes = [by_id[i] for i in ids]
+    for s in scenes:  # a log ending early: the missing future poses are unknown, not zero
+        if len(s.future) < future:
+            s.future = np.concatenate([s.future, np.full((future - len(s.future), 3), np.nan)])
     targets = window_targets(
         dataset, held_out, cfg.conditioning.ego_features, cfg.trajectory.poses, cfg.conditioning.history_poses
     )
@@ -173,13 +222,27 @@ def plan_latency_ms(model: DAWN, data: EvalWindows, repeats: int = 5, **options:
     return float(np.median(times))
 
 
-def score(protocol: str, plans: dict[str, np.ndarray], scenes: list[Scene]) -> dict[str, dict[str, float]]:
-    """Metrics of each method's (N, H, 3) plans under a protocol."""
+def score(
+    protocol: str,
+    plans: dict[str, np.ndarray],
+    scenes: list[Scene],
+    collision: Sequence[str] = ("geometric",),
+    partial_futures: str = "drop",
+) -> dict[str, dict[str, float]]:
+    """Metrics of each method's (N, H, 3) plans under a protocol.
+
+    nuScenes: `collision` modes side by side (the first under the plain column names) and the
+    `partial_futures` convention (see eval/nuscenes_metrics.py).
+    """
     if protocol == "nuscenes":
+        n = PROTOCOL_POSES["nuscenes"]
         return {
-            name: evaluate_nuscenes(p[:, : PROTOCOL_POSES["nuscenes"]], scenes) for name, p in plans.items()
+            name: evaluate_nuscenes_modes(p[:, :n], scenes, collision, partial_futures)
+            for name, p in plans.items()
         }
     if protocol == "navsim":
+        if any(np.isnan(s.future).any() for s in scenes):
+            raise ValueError("PDMS needs windows with their whole future; load them without partial futures")
         return evaluate_pdms({name: p[:, : PROTOCOL_POSES["navsim"]] for name, p in plans.items()}, scenes)
     raise ValueError(f"unknown protocol {protocol!r}; use nuscenes or navsim")
 

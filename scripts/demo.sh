@@ -53,7 +53,7 @@ for s in 1 2 3 4; do dawn-model plot-run "$RUNS/stage$s" --out "$OUT/loss-stage$
 
 step "evaluation on the held-out logs beside constant velocity and the ego-status MLP"
 dawn-model eval --checkpoint "$RUNS/stage4" --data "$DATA" --protocol navsim --out "$OUT/report-navsim"
-dawn-model eval --checkpoint "$RUNS/stage4" --data "$DATA" --protocol nuscenes --out "$OUT/report-nuscenes"
+dawn-model eval --checkpoint "$RUNS/stage4" --data "$DATA" --protocol nuscenes --collision geometric,uniad --out "$OUT/report-nuscenes"
 
 step "ablations (rounds, rollout horizon, coupling) and pictures"
 dawn-model ablate --checkpoint "$RUNS/stage4" --data "$DATA" --protocol navsim --out "$OUT/ablation" --limit 32

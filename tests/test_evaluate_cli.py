@@ -89,6 +89,81 @@ def test_eval_reports_model_and_baselines(trained, tmp_path, protocol, metric):
         assert 0 <= rows["Constant velocity"]["PDMS"] <= 100
 
 
+def test_eval_nuscenes_collision_modes_side_by_side_and_partial_futures(trained, tmp_path):
+    import polars as pl
+
+    from dawn_data.dataset import Dataset
+
+    data, run = trained
+    common = ["eval", "--checkpoint", run, "--data", data, "--protocol", "nuscenes", "--mlp-epochs", 5]
+    text = invoke(*common, "--split", "val", "--out", tmp_path / "r", "--collision", "geometric,uniad")
+    report = json.loads((tmp_path / "r.json").read_text())
+    invoke(
+        *common,
+        "--split",
+        "val",
+        "--out",
+        tmp_path / "u",
+        "--collision",
+        "uniad",
+        "--partial-futures",
+        "uniad",
+    )
+    masked = json.loads((tmp_path / "u.json").read_text())
+    # the val log's anchors 3 .. n - 1 have their 4 history frames; 3 .. n - 7 all 6 future poses
+    frames = Dataset(data).scan_frames().select("log_id").collect()
+    val = Dataset(data).logs.filter(pl.col("split") == "val")["log_id"].to_list()
+    n = frames.filter(pl.col("log_id").is_in(val)).height
+    kept = {"drop": n - 9, "uniad": n - 3}
+    assert report["meta"]["samples_kept"] == kept and masked["meta"]["samples_kept"] == kept
+    assert (
+        report["meta"]["collision"] == ["geometric", "uniad"] and report["meta"]["partial_futures"] == "drop"
+    )
+    assert "collision: geometric, uniad; partial futures: drop" in report["title"]
+    assert "collision: uniad; partial futures: uniad" in masked["title"]
+    for name, row in report["results"].items():
+        assert row["samples"] == kept["drop"], name
+        assert (
+            masked["results"][name]["samples"] == kept["uniad"]
+            and masked["results"][name]["missing_steps"] > 0
+        )
+        for h in ("1s", "2s", "3s", "avg"):
+            assert 0 <= row[f"uniad/Col@{h}"] <= 100 and 0 <= row[f"uniad/Col@{h} [uniad]"] <= 100
+    assert "uniad/Col@3s [geometric]" in text and "uniad/Col@3s [uniad]" in text  # both modes named
+    assert f"drop keeps those with all 6 future poses: {kept['drop']}" in text
+
+
+@pytest.mark.parametrize(
+    "extra",
+    [["--collision", "vad"], ["--collision", "uniad,uniad"], ["--partial-futures", "keep"]],
+)
+def test_eval_rejects_bad_nuscenes_options(trained, tmp_path, extra):
+    data, run = trained
+    for protocol in ("nuscenes", "navsim"):
+        with one_thread():
+            result = runner.invoke(
+                app, ["eval", "--checkpoint", str(run), "--data", str(data), "--protocol", protocol, *extra]
+            )
+        assert result.exit_code == 2, result.output
+    with one_thread():
+        result = runner.invoke(
+            app,
+            [
+                "eval",
+                "--checkpoint",
+                str(run),
+                "--data",
+                str(data),
+                "--protocol",
+                "navsim",
+                "--collision",
+                "uniad",
+            ],
+        )
+    message = " ".join(result.output.replace("│", " ").split())  # the usage box wraps its lines
+    assert result.exit_code == 2 and "apply to --protocol nuscenes" in message
+
+
 def test_eval_switches_change_the_plans(trained, tmp_path):
     data, run = trained
     outs = {}

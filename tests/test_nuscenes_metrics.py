@@ -250,3 +250,31 @@ def test_modes_side_by_side_and_bad_modes():
         nm.evaluate_nuscenes(THROUGH[None], scenes, partial_futures="keep")
     with pytest.raises(ValueError, match="yaw"):
         nm.PlanningMetric(yaw_aware=True, collision="stp3")
+
+
+def test_nuscenes_report_names_the_modes_and_the_windows_kept(tmp_path):
+    from dawn_model.eval import report
+
+    car = [("car", "vehicle.car", PARKED)]
+    scenes = [partial_scene(6, car), partial_scene(6, car), partial_scene(2, car)]
+    plans = {"through": np.stack([THROUGH] * 3), "beside": np.stack([BESIDE] * 3)}
+    results = {
+        k: nm.evaluate_nuscenes_modes(p, scenes, ("geometric", "uniad"), "uniad") for k, p in plans.items()
+    }
+    kwargs = report.nuscenes_report(results, scenes, ["3 windows"], ("geometric", "uniad"), "uniad")
+    _, md = report.write_report(results, tmp_path / "r", **kwargs)
+    payload = report.read_report(tmp_path / "r.json")
+    assert payload["meta"]["samples_kept"] == {"drop": 2, "uniad": 3}
+    assert payload["meta"]["collision"] == ["geometric", "uniad"]
+    assert (
+        payload["title"]
+        == "nuScenes open-loop planning (collision: geometric, uniad; partial futures: uniad)"
+    )
+    assert "uniad/Col@3s [uniad]" in payload["columns"] and "uniad/Col@3s" in payload["columns"]
+    head = md.read_text().splitlines()[2].split(" | ")
+    assert "uniad/Col@3s [geometric]" in head and "uniad/Col@3s [uniad]" in head and "uniad/L2@3s" in head
+    notes = payload["notes"]
+    assert notes[0] == "3 windows" and any("uniad keeps all: 3" in n and "3 of 3" in n for n in notes)
+    assert sum(n.startswith("Collision mode ") for n in notes) == 2
+    single = report.nuscenes_report(results, scenes)
+    assert single["labels"] == {} and "[uniad]" not in " ".join(single["columns"])

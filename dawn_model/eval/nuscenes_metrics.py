@@ -8,27 +8,55 @@ differ only in how a horizon t is summarised (the reason published tables disagr
   and 2.0 s; the same for the collision rate);
 * UniAD (`uniad/...`): the value at t (L2@2s = the error of the 2.0 s pose).
 
-"avg" is the mean of the 1, 2 and 3 s values. Collision rates are percentages.
+"avg" is the mean of the 1, 2 and 3 s values. Collision rates are percentages. L2 is the planar
+distance between planned and recorded (x, y) at each step.
 
-Choices, following the reference `PlanningMetric` of ST-P3 and UniAD (they share the code):
+Shared by every mode, as in the reference `PlanningMetric` of ST-P3 and UniAD (one code, two copies):
+a grid of +-50 m at 0.5 m (200 x 200 cells) around the anchor pose; the ego box 4.084 m x 1.85 m,
+its centre 0.5 m ahead of the planned pose, represented by the 32 cells it covers at the origin and
+*translated* by each planned (x, y): the box stays aligned with the anchor heading (`yaw_aware=True`
+turns it with each pose, geometric mode only); a step at which the *recorded* ego already collides
+(annotation noise, agents passing through the ego) counts as no collision for every method and
+still counts in the denominator.
 
-* Grid: +-50 m at 0.5 m (200 x 200 cells) centred on the anchor pose, x forward, y left. A cell is
-  occupied at step t when its centre lies inside an agent's oriented box at that step (ST-P3
-  rasterises the polygons of `vehicle.*` and `human.*` boxes, here: the road-user categories of
-  `scenes.is_agent_category`; static objects such as barriers and cones are not drawn).
-* Ego box: 4.084 m x 1.85 m, its centre 0.5 m ahead of the planned pose, represented by the 32 cell
-  centres it covers when the ego stands at the origin. At each step these points are *translated*
-  by the planned (x, y) and looked up in the grid: the reference keeps the box aligned with the
-  anchor heading and ignores the planned yaw. `yaw_aware=True` rotates the points by each pose's
-  yaw first (the same footprint, turned with the vehicle), which matters on sharp turns.
-* Exclusion: a step at which the *recorded* ego, with the same footprint, already overlaps an
-  occupied cell (annotation noise, or agents that pass through the ego) counts as no collision for
-  every method. As in the reference, such steps still count in the denominator.
-* Differences from the reference, on purpose: points outside the grid are ignored (the reference
-  clips them onto its border cells), and the lookup uses the cells' nominal extents (the
-  reference's lookup and cv2 rasterisation are offset by a quarter to half a cell from each other).
+Collision modes (`collision=`):
 
-L2 is the planar distance between planned and recorded (x, y) at each step.
+* geometric (default): the true footprints. A cell is occupied when its centre lies inside a road
+  user's oriented box (`scenes.is_agent_category`: vehicles, pedestrians, cyclists; not barriers,
+  cones or other static objects); each ego footprint point is read from the cell that contains it;
+  points off the grid are free.
+* stp3: ST-P3's code, exactly. Boxes of `'vehicle' in name` or `'human' in name` categories
+  (NuscenesData.get_birds_eye_view_label) are filled with cv2.fillPoly on corners rounded to cell
+  indices, in an [x forward, y left] grid; the footprint cells are offset by pose / 0.5, truncated
+  (astype(int32)) and clamped onto the border (evaluate_single_coll).
+* uniad: UniAD's code, exactly: the same lookup, vehicle classes only (GenerateOccFlowLabels with
+  only_vehicle: car, truck, bus, trailer, construction vehicle, bicycle, motorcycle; not the
+  emergency vehicles, which mmdet3d's name mapping leaves out, nor pedestrians), float32 corners in
+  the LiDAR frame (x right, y forward): a [forward, right] grid.
+
+The two references round box corners to cell indices ((x + 50) / 0.5: a cell stands for the point
+at its lower edge) but read the footprint by truncating (x + 49.75) / 0.5: 0.25 to 0.75 m (half a
+cell to one and a half) behind the point, along both axes. Measured with
+`benchmarks/nuscenes_collision_offsets.py --phases 64 --step 0.02` (a 4.5 m x 1.9 m car and a 0.7 m
+pedestrian at random sub-cell positions, the ego pose swept around them), their collision zone sits
+0.49-0.50 m behind the true one and 0.50 m to the side along each grid's lateral axis: ST-P3 counts
+lateral cells to the left, UniAD (which negates the LiDAR x twice, i.e. not at all, where ST-P3
+negates it once) to the right, so the two zones are mirror images, ST-P3's 0.5 m right of the true
+zone and UniAD's 0.5 m left (geometric: within 0.02 m). The rounded corners fill 1.40 times the
+cells the geometric mode marks for the car and 2.86 times for the pedestrian; the zones cover 1.03
+(car) and 1.05 (pedestrian) times the true overlap area, the geometric mode's 0.85 and 0.77 times
+(its 32 points span 3.5 m x 1.5 m).
+
+Not reproduced: the unified schema has one ego reference point (nuScenes: the ego pose, the rear
+axle), where the references plan the LiDAR's path; it has no visibility, so ST-P3's filter of
+barely visible boxes at the history frames and its rule to draw only agents seen there are left
+out; and ST-P3 draws each future frame in that frame's ego frame and warps it to the present with a
+nearest-neighbour resampling, where the stp3 mode, like UniAD, draws all of them in the present frame.
+
+Partial futures (`partial_futures=`): "drop" scores the windows with all 6 recorded future poses
+(ST-P3 and VAD); "uniad" also scores the windows whose log ends earlier, as UniAD's validation set
+does: missing steps add zero L2 and no collision (UniAD fills their occupancy with its ignore value,
+so the recorded ego "collides" there) and each window counts in the denominator.
 """
 
 from __future__ import annotations

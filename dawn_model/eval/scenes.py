@@ -310,13 +310,15 @@ def load_scenes(
     future: int = 12,
     stride: int = 1,
     agent_radius: float = AGENT_RADIUS_M,
+    windows: pl.DataFrame | None = None,
 ) -> list[Scene]:
     """Scenes of a dataset's windows (index hH-fF-sS), optionally restricted to splits or ids.
 
-    Windows are returned in index order (log, anchor).
+    Windows are returned in index order (log, anchor). `windows`: rows with the index's columns to
+    use instead of the index (e.g. windows whose future ends with the log, which it leaves out).
     """
     index_path = dataset.root / "index" / windows_filename(history, future, stride)
-    windows = dataset.windows(history, future, stride)
+    windows = dataset.windows(history, future, stride) if windows is None else windows
     if split is not None:
         splits = [split] if isinstance(split, str) else list(split)
         windows = windows.filter(pl.col("split").is_in(splits))
