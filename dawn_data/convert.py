@@ -23,7 +23,7 @@ from dawn_data import __version__
 from dawn_data.errors import DawnDataError, SkipLog
 from dawn_data.image import resize_cover, resized_intrinsics
 from dawn_data.records import FrameRecord, LogRecord
-from dawn_data.resample import resample_indices
+from dawn_data.resample import Resampled, resample_indices
 from dawn_data.schema import arrow_schema
 from dawn_data.sources import SOURCES, import_source
 from dawn_data.video import VideoWriter
@@ -84,7 +84,7 @@ def select_shard(logs: list[str], shard: tuple[int, int] | None) -> list[str]:
     return [log for k, log in enumerate(sorted(logs)) if k % n == i]
 
 
-def _frame_rows(log_id: str, frames: list[FrameRecord]) -> pa.Table:
+def frame_rows(log_id: str, frames: list[FrameRecord]) -> pa.Table:
     def agents(f: FrameRecord):
         if f.agents is None:
             return None
@@ -126,13 +126,8 @@ def _frame_rows(log_id: str, frames: list[FrameRecord]) -> pa.Table:
     return pa.table(columns, schema=arrow_schema("frames"))
 
 
-def convert_log(
-    record: LogRecord, parts: LogParts, options: ConvertOptions, source_log: str
-) -> dict[str, Any]:
-    """Write one log's parts into the staging folder; returns its summary.
-
-    `source_log` is the log's name in its source (what `Source.list_logs` returned).
-    """
+def select_frames(record: LogRecord, options: ConvertOptions) -> tuple[list[FrameRecord], Resampled]:
+    """The log's frames in time order, resampled to the dataset rate (what becomes its rows)."""
     log_id = record.log_id
     if not _LOG_ID.match(log_id):
         raise DawnDataError(record.source_path, f"log id {log_id!r} is not a safe file name")
@@ -146,7 +141,18 @@ def convert_log(
         raise DawnDataError(record.source_path, f"duplicate frame timestamp {dup} in log {log_id}")
     frames = [frames[i] for i in order]
     picked = resample_indices(t_us[order], options.fps, options.tolerance)
-    frames = [frames[i] for i in picked.indices]
+    return [frames[i] for i in picked.indices], picked
+
+
+def convert_log(
+    record: LogRecord, parts: LogParts, options: ConvertOptions, source_log: str
+) -> dict[str, Any]:
+    """Write one log's parts into the staging folder; returns its summary.
+
+    `source_log` is the log's name in its source (what `Source.list_logs` returned).
+    """
+    log_id = record.log_id
+    frames, picked = select_frames(record, options)
 
     cam = record.camera
     W, H = options.width, options.height
@@ -177,7 +183,7 @@ def convert_log(
             map_table.sort_by([("layer", "ascending"), ("element_index", "ascending")]), parts.map
         )
 
-    write_table_atomic(_frame_rows(log_id, frames), parts.frames)
+    write_table_atomic(frame_rows(log_id, frames), parts.frames)
     log_row = {
         "log_id": [log_id],
         "source": [record.source],

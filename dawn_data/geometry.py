@@ -21,9 +21,10 @@ ArrayLike = float | list | tuple | np.ndarray
 # Angles
 
 
-def wrap_angle(a: ArrayLike) -> np.ndarray:
-    """Angle(s) wrapped to (-pi, pi]."""
-    return np.pi - (np.pi - np.asarray(a, dtype=np.float64)) % (2 * np.pi)
+def wrap_angle(a: ArrayLike) -> np.ndarray | float:
+    """Angle(s) wrapped to (-pi, pi] (a float for a scalar)."""
+    out = np.pi - (np.pi - np.asarray(a, dtype=np.float64)) % (2 * np.pi)
+    return float(out) if out.ndim == 0 else out
 
 
 # ---------------------------------------------------------------------------------------------

@@ -1,34 +1,54 @@
-"""Ego dynamics from a pose sequence, for sources that record poses but no velocities."""
+"""Causal ego dynamics from a pose sequence, for sources that record poses but no velocities.
+
+Every derivative is a causal one (`geometry.causal_derivative`): the value at a pose uses that
+pose and earlier ones only, so converting a log cut after any frame gives the same dynamics for
+the frames it keeps. The first pose has no past and gets NaN (written as null), never a value
+borrowed from the poses after it.
+"""
 
 from __future__ import annotations
 
 import numpy as np
 
+from dawn_data.geometry import causal_derivative, rotate_to_ego
 
-def ego_dynamics(t_us: np.ndarray, x: np.ndarray, y: np.ndarray, yaw: np.ndarray) -> dict[str, np.ndarray]:
-    """Ego-frame velocity, acceleration and yaw rate (keys vx, vy, ax, ay, yaw_rate) by finite differences.
+# Polynomial degree of the causal derivatives: the pose and its two predecessors, so that the
+# velocity is that at the pose itself, not half a sample earlier as a plain backward difference.
+ORDER = 2
 
-    All derivatives are `np.gradient` on the actual (possibly uneven) timestamps, i.e. central
-    differences inside the sequence. Global velocity (d(x, y)/dt) and yaw rate (d(unwrapped
-    yaw)/dt) use second-order one-sided differences at the two ends, so they stay accurate under
-    acceleration; acceleration is the derivative of that global velocity with first-order
-    one-sided differences at the ends (a second-order extrapolation amplifies braking onsets).
-    Velocity and acceleration are then rotated into the ego frame of each pose (x forward,
-    y left). With two poses every derivative is the one chord; a single pose has none (NaN).
+
+def _seconds(t_us: np.ndarray) -> np.ndarray:
+    t_us = np.asarray(t_us, dtype=np.int64)
+    return (t_us - (int(t_us[0]) if len(t_us) else 0)) * 1e-6
+
+
+def causal_ego_dynamics(
+    t_us: np.ndarray, x: np.ndarray, y: np.ndarray, yaw: np.ndarray, min_step_s: float = 0.0
+) -> dict[str, np.ndarray]:
+    """Ego-frame velocity, acceleration and yaw rate (keys vx, vy, ax, ay, yaw_rate) at every pose.
+
+    `t_us` (N,) strictly increasing microseconds; x, y global metres; yaw radians (any wrapping).
+    Velocity is the causal derivative of the global position, acceleration the causal derivative
+    of that velocity (so the first two poses have none), both rotated into the ego frame of the
+    pose (x forward, y left); yaw rate is the causal derivative of the unwrapped heading.
+    `min_step_s` skips predecessors closer than that in time (poses of several sensors logged a
+    few milliseconds apart).
     """
-    n = len(t_us)
-    if n < 2:
-        nan = np.full(n, np.nan)
-        return {"vx": nan, "vy": nan, "ax": nan, "ay": nan, "yaw_rate": nan}
-    t = (np.asarray(t_us, dtype=np.int64) - int(t_us[0])) * 1e-6
-    order = 2 if n > 2 else 1  # np.gradient needs three samples for second-order ends
-    gvx, gvy = np.gradient(x, t, edge_order=order), np.gradient(y, t, edge_order=order)
-    gax, gay = np.gradient(gvx, t), np.gradient(gvy, t)
-    c, s = np.cos(yaw), np.sin(yaw)
-    return {
-        "vx": c * gvx + s * gvy,
-        "vy": -s * gvx + c * gvy,
-        "ax": c * gax + s * gay,
-        "ay": -s * gax + c * gay,
-        "yaw_rate": np.gradient(np.unwrap(yaw), t, edge_order=order),
-    }
+    t = _seconds(t_us)
+    yaw = np.unwrap(np.asarray(yaw, dtype=np.float64))
+    xy = np.stack([np.asarray(x, dtype=np.float64), np.asarray(y, dtype=np.float64)], axis=1)
+    velocity = causal_derivative(t, xy, ORDER, min_step_s)  # (N, 2) global
+    acceleration = causal_derivative(t, velocity, ORDER, min_step_s)
+    vx, vy = rotate_to_ego(velocity[:, 0], velocity[:, 1], yaw)
+    ax, ay = rotate_to_ego(acceleration[:, 0], acceleration[:, 1], yaw)
+    return {"vx": vx, "vy": vy, "ax": ax, "ay": ay, "yaw_rate": causal_yaw_rate(t_us, yaw, min_step_s)}
+
+
+def causal_yaw_rate(t_us: np.ndarray, yaw: np.ndarray, min_step_s: float = 0.0) -> np.ndarray:
+    """(N,) yaw rate (rad/s, counter-clockwise) at every heading from it and the earlier ones."""
+    return causal_derivative(_seconds(t_us), np.unwrap(np.asarray(yaw, dtype=np.float64)), ORDER, min_step_s)
+
+
+def causal_rate(t_s: np.ndarray, values: np.ndarray) -> np.ndarray:
+    """Causal time derivative (same degree as the dynamics) of samples at times `t_s` seconds."""
+    return causal_derivative(np.asarray(t_s, dtype=np.float64), values, ORDER)

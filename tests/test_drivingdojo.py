@@ -190,7 +190,9 @@ def test_round_trip_convert_index_validate(corpus, converted, sims):
         assert frames["agents"].null_count() == len(frames)  # the corpus has no boxes: None, never []
         assert frames["driving_command"].null_count() == len(frames)
         assert frames["caption"].null_count() == len(frames)
-        assert frames["ego_vx"].null_count() == 0 and frames["ego_yaw_rate"].null_count() == 0
+        # dynamics are causal derivatives: the first frame has no past, nothing is invented for it
+        for col in ("ego_vx", "ego_yaw_rate", "ego_ax"):
+            assert frames[col].null_count() == 1 and frames[col][0] is None, col
         assert frames["source_token"].to_list() == [f"videos/{log_id}/{int(j):06d}.jpg" for j in k]
         # video frame j is the JPEG the frame came from
         picks = [0, len(frames) - 1]
@@ -235,7 +237,7 @@ def test_converted_poses_within_5cm_of_the_world(corpus, converted, sims):
         err5, _, _ = pose_errors(xy5, np.array([f.ego_yaw for f in fr]), truth_xy, truth_yaw)
         assert err5 < 0.05
         vx = np.array([f.ego_vx for f in fr])  # the rear axle's forward speed is the box's
-        assert np.abs(vx[2:-2] - sim.ego[2:-2, 4]).max() < 0.15  # finite differences of 5 Hz poses
+        assert np.abs(vx[2:] - sim.ego[2:, 4]).max() < 0.15  # causal derivatives of 5 Hz poses
         assert all(f.ego_z == 0.0 for f in fr)
     print(f"max converted pose error over {LOGS} clips of {SECONDS:g} s: {worst * 100:.2f} cm")
 
@@ -284,10 +286,14 @@ LEVER = np.array([2.35, 0.3, 1.5])
     [
         (clothoid(1 / 40.0, 0.0), np.full(60, 3.0), 1e-9),  # circle: the arc model alone is exact
         (clothoid(-1 / 25.0, 0.0), np.linspace(3.0, 0.4, 50), 1e-9),  # braking through a tight bend
-        # curvature changing along the path: a circular arc per step would be 26-39 cm off here
-        (clothoid(0.0, 1 / 30.0 / 150.0), np.full(60, 2.5), 1e-9),  # straight into a 30 m radius
-        (clothoid(0.01, -2e-4), np.abs(np.sin(np.arange(80) / 9.0)) * 3 + 0.2, 1e-9),  # and speed varies
-        (lambda s: 0.6 * np.sin(s / 25.0), np.full(70, 3.0), 5e-3),  # S-bends, 42 m radius at the apexes
+        # Curvature changing along the path: a circular arc per step would be 26-39 cm off here. The
+        # heading cubic uses no translation after a step (causality), so the first step, with only
+        # its own chord, is a circular arc: that misses a clothoid's chord angle by k1 s^2 / 12 and
+        # turns the rest of the path by it (8.5 mm after 150 m into a 30 m radius); an S-bend is
+        # 8.6 mm off after 210 m (5 mm with the cubic centred on each step, which looked ahead).
+        (clothoid(0.0, 1 / 30.0 / 150.0), np.full(60, 2.5), 1e-2),  # straight into a 30 m radius
+        (clothoid(0.01, -2e-4), np.abs(np.sin(np.arange(80) / 9.0)) * 3 + 0.2, 2e-5),  # and speed varies
+        (lambda s: 0.6 * np.sin(s / 25.0), np.full(70, 3.0), 1e-2),  # S-bends, 42 m radius at the apexes
     ],
 )
 def test_reconstruction_of_known_drives(heading, distances, tol):

@@ -22,6 +22,7 @@ from hypothesis import strategies as st
 
 from dawn_data.commands import commands_from_path
 from dawn_data.errors import DawnDataError
+from dawn_data.kinematics import causal_yaw_rate
 from dawn_data.safe_pickle import load_pickle, loads_pickle, resolve_allowed
 from dawn_data.sources import get_source
 from dawn_data.sources.navsim import NavsimSource, split_of_folder
@@ -275,16 +276,21 @@ def test_read_log_equals_world(corpus, sims):
         frames = list(rec.frames)
         assert len(frames) == FRAMES
         truth = sim.ego[::5]  # (F, 9) x, y, z, yaw, vx, vy, ax, ay, yaw_rate
+        assert frames[0].ego_yaw_rate is None  # derived from earlier headings: the first has none
         got = np.array(
             [
                 [f.ego_x, f.ego_y, f.ego_z, f.ego_yaw, f.ego_vx, f.ego_vy, f.ego_ax, f.ego_ay, f.ego_yaw_rate]
                 for f in frames
-            ]
+            ],
+            dtype=np.float64,
         )
         np.testing.assert_allclose(got[:, :3], truth[:, :3], atol=0.01)
         assert np.abs(np.angle(np.exp(1j * (got[:, 3] - truth[:, 3])))).max() < 1e-3
         np.testing.assert_allclose(got[:, 4:8], truth[:, 4:8], atol=1e-9)
-        np.testing.assert_allclose(got[:, 8], truth[:, 8], atol=0.02)  # finite differences at 2 Hz
+        # causal derivative of the 2 Hz headings (the recorded ones and those before them)
+        np.testing.assert_allclose(got[1:, 8], truth[1:, 8], atol=0.02)
+        t_us = np.array([f.timestamp_us for f in frames])
+        np.testing.assert_allclose(got[:, 8], causal_yaw_rate(t_us, got[:, 3]), atol=1e-12)
         expected_cmd = commands_from_path(sim.t_us[::5], truth[:, 0], truth[:, 1], truth[:, 3])
         assert [f.driving_command for f in frames] == [int(c) for c in expected_cmd]
         assert [f.timestamp_us for f in frames] == [int(t) for t in sim.t_us[::5]]
@@ -567,3 +573,22 @@ def test_non_allow_listed_globals_are_refused(module, name, stack):
         loads_pickle(data, "x.pkl")
     assert err.value.path == "x.pkl"
     assert set(sys.modules) - before == set()  # refused before anything was imported
+
+
+def test_without_ego_dynamic_state_dynamics_are_causal_derivatives_of_the_poses(corpus, sims, tmp_path):
+    root = tmp_path / "no-dynamics"
+    shutil.copytree(corpus, root)
+    pkl = _pickles(root)[0]
+    frames = load_pickle(pkl)
+    for f in frames:
+        del f["ego_dynamic_state"]
+    with open(pkl, "wb") as fh:
+        pickle.dump(frames, fh)
+    log = f"{pkl.parent.name}/{pkl.stem}"
+    rec = NavsimSource(root).read_log(log)
+    got = list(rec.frames)
+    truth = sims[rec.log_id].ego[::5]
+    assert got[0].ego_vx is None and got[1].ego_vx is not None  # no past, then one earlier pose
+    assert got[1].ego_ax is None and got[2].ego_ax is not None  # acceleration needs two
+    vx = np.array([f.ego_vx for f in got[2:]])
+    assert np.abs(vx - truth[2:, 4]).max() < 0.1  # 2 cm/s on this corpus

@@ -14,8 +14,7 @@ from shapely import wkb as shapely_wkb
 from shapely.geometry import LineString, Point
 
 from dawn_data.errors import DawnDataError
-from dawn_data.kinematics import ego_dynamics
-from dawn_data.rotations import quaternion_yaw
+from dawn_data.geometry import quaternion_wxyz_yaw
 from dawn_data.sources.nuscenes import NuScenesSource
 from dawn_data.synth import nuscenes_format, render
 from dawn_data.synth.world import simulate_log
@@ -197,19 +196,16 @@ def test_read_log_matches_the_world(corpus: Path, sims) -> None:
         assert [f.timestamp_us for f in log.frames] == sim.t_us[keys].tolist()
         np.testing.assert_allclose(got[:, :2], truth[:, :2], atol=0.01)
         assert np.abs(np.angle(np.exp(1j * (got[:, 2] - truth[:, 2])))).max() < 1e-3
-        # Finite differences of 2 Hz poses: central inside the log, one-sided at its ends.
-        err = np.abs(got[:, 3:] - truth[:, 3:])
-        assert err[1:-1, :2].max() < 0.25  # vx, vy m/s
-        assert err[:, :2].max() < 1.0
-        assert np.median(err[1:-1, 2:4]) < 0.1 and err[1:-1, 2:4].max() < 2.0  # ax, ay m/s^2
-        assert err[:, 4].max() < 0.02  # yaw rate rad/s
+        # The CAN bus pose message at the keyframe's time is the world's ego state then.
+        np.testing.assert_allclose(got[:, 3:], truth[:, 3:], atol=1e-9)
         assert (
             all(f.driving_command in (0, 1, 2) for f in log.frames[:-1])
             and log.frames[-1].driving_command == 3
         )
 
-        velocity_err = []
-        for f, j in zip(log.frames, keys):
+        velocity_err, chord_err = [], []
+        for k, (f, j) in enumerate(zip(log.frames, keys)):
+            before = {a.track_id: a for a in sim.agents_at(int(keys[k - 1]))} if k else {}
             truth_agents = sorted(sim.agents_at(int(j)), key=lambda a: (a.x, a.y))
             agents = sorted(f.agents, key=lambda a: (a.x, a.y))
             assert len(agents) == len(truth_agents)
@@ -220,12 +216,19 @@ def test_read_log_matches_the_world(corpus: Path, sims) -> None:
                     [a.length, a.width, a.height], [t.length, t.width, t.height], atol=0.01
                 )
                 assert abs(np.angle(np.exp(1j * (a.yaw - t.yaw)))) < 1e-3
+                assert (a.vx is None) == (t.track_id not in before)
                 if a.vx is not None:
                     velocity_err.append(np.hypot(a.vx - t.vx, a.vy - t.vy))
+                    p = before[t.track_id]
+                    chord = (t.x - p.x) / 0.5, (t.y - p.y) / 0.5
+                    chord_err.append(np.hypot(a.vx - chord[0], a.vy - chord[1]))
 
-        # The devkit's box velocity is a central difference over +-0.5 s: exact for steady
-        # traffic, off by up to about decel * 0.25 s where the lead brakes to a stop.
-        assert np.median(velocity_err) < 0.05 and max(velocity_err) < 2.0
+        # The backward difference to the previous annotation (0.5 s earlier), nothing later: it
+        # is the chord of the last half second, which trails the true velocity by about
+        # accel * 0.25 s (up to ~2 m/s where the lead brakes to a stop).
+        assert max(chord_err) < 1e-3
+        assert np.median(velocity_err) < 0.15 and max(velocity_err) < 2.0
+        assert all(a.vx is None for a in log.frames[0].agents)  # no earlier annotation: unknown
 
         image = log.frames[0].image()
         assert image.shape == (SIZE[1], SIZE[0], 3) and image.dtype == np.uint8
@@ -238,20 +241,6 @@ def test_read_log_matches_the_world(corpus: Path, sims) -> None:
         drivable = layers["drivable_area"][0]
         assert all(drivable.contains(Point(p)) for p in got[:, :2])
         assert drivable.within(path.buffer(100.0 + 1e-6))  # cropped to the neighbourhood
-
-
-def test_ego_dynamics_of_a_circle_are_exact_enough() -> None:
-    t_us = np.arange(0, 10_000_001, 500_000)
-    t = t_us * 1e-6
-    radius, omega = 50.0, 0.2  # 10 m/s on a left-hand circle
-    x, y = radius * np.sin(omega * t), radius * (1 - np.cos(omega * t))
-    d = ego_dynamics(t_us, x, y, omega * t)
-    # Central differences over +-0.5 s see the chord: sin(0.1) / 0.1 = 0.9983 of the speed.
-    np.testing.assert_allclose(d["vx"], radius * omega, rtol=5e-3)
-    np.testing.assert_allclose(d["vy"], 0.0, atol=0.02)
-    np.testing.assert_allclose(d["ay"][1:-1], radius * omega**2, rtol=5e-3)  # centripetal
-    np.testing.assert_allclose(d["yaw_rate"], omega, rtol=1e-9)
-    assert quaternion_yaw([np.cos(0.6), 0, 0, np.sin(0.6)]) == pytest.approx(1.2)
 
 
 def table_copy(corpus: Path, dst: Path) -> Path:
@@ -312,3 +301,65 @@ def test_scene_names_and_tables_are_json_lists(corpus: Path) -> None:
         "accel",
         "rotation_rate",
     }
+
+
+def test_can_bus_expansion_has_what_the_devkit_api_reads(corpus: Path, sims) -> None:
+    from nuscenes.can_bus.can_bus_api import NuScenesCanBus
+
+    can = NuScenesCanBus(dataroot=str(corpus))
+    for scene, sim in zip(("scene-0061", "scene-0103"), sims):
+        pose = can.get_messages(scene, "pose")
+        assert len(pose) == sim.n and [m["utime"] for m in pose] == sim.t_us.tolist()
+        for m, row in zip(pose, sim.ego):
+            assert set(m) == {"utime", "pos", "orientation", "vel", "accel", "rotation_rate"}
+            assert len(m["pos"]) == 3 and len(m["orientation"]) == 4
+            np.testing.assert_allclose(m["pos"][:2], row[:2])
+            np.testing.assert_allclose(m["vel"][:2], row[4:6])
+            np.testing.assert_allclose(m["accel"][:2], row[6:8])
+            assert m["rotation_rate"][2] == pytest.approx(row[8])
+            assert quaternion_wxyz_yaw(m["orientation"]) == pytest.approx(row[3])
+        monitor = can.get_messages(scene, "vehicle_monitor")
+        assert [m["utime"] for m in monitor] == sim.t_us[::5].tolist()  # 2 Hz
+        speed = np.hypot(sim.ego[::5, 4], sim.ego[::5, 5]) * 3.6
+        np.testing.assert_allclose([m["vehicle_speed"] for m in monitor], speed, atol=0.006)
+        meta = can.get_messages(scene, "meta")
+        assert meta["pose"]["message_count"] == sim.n and meta["pose"]["message_freq"] == pytest.approx(10.0)
+        route, poses = can.get_pose_and_route(scene, print_warnings=False)
+        assert route.shape[1] == 2 and poses.shape == (sim.n, 2)
+    assert can.list_misaligned_routes() == []  # the ego drives on its route
+
+
+def test_without_can_bus_dynamics_are_causal_differences_of_every_ego_pose(
+    corpus: Path, sims, tmp_path: Path
+) -> None:
+    root = table_copy(corpus, tmp_path / "no-can")
+    log = NuScenesSource(root).read_log("scene-0061")
+    sim = sims[0]
+    keys = np.arange(0, sim.n, 5)
+    got = np.array(
+        [[f.ego_vx, f.ego_vy, f.ego_ax, f.ego_ay, f.ego_yaw_rate] for f in log.frames[1:]], dtype=np.float64
+    )
+    truth = sim.ego[keys[1:]][:, 4:9]
+    # the first keyframe has no earlier pose: nothing is known, nothing is invented
+    first = log.frames[0]
+    assert first.ego_vx is None and first.ego_ax is None and first.ego_yaw_rate is None
+    # derivatives of the 10 Hz poses (camera sweeps and keyframes), not of the 2 Hz keyframes
+    err = np.abs(got - truth)
+    assert err[:, :2].max() < 0.05  # vx, vy m/s
+    assert np.median(err[:, 2:4]) < 0.1 and err[:, 2:4].max() < 1.0  # ax, ay m/s^2
+    assert err[:, 4].max() < 0.01  # yaw rate rad/s
+
+
+def test_a_malformed_can_bus_file_names_it(corpus: Path, tmp_path: Path) -> None:
+    root = table_copy(corpus, tmp_path / "bad-can")
+    shutil.copytree(corpus / "can_bus", root / "can_bus")
+    path = root / "can_bus" / "scene-0061_pose.json"
+    messages = json.loads(path.read_text())
+    messages[3]["vel"] = [1.0, "fast", 0.0]
+    path.write_text(json.dumps(messages))
+    with pytest.raises(DawnDataError) as e:
+        NuScenesSource(root).read_log("scene-0061")
+    assert str(path) in str(e.value) and "vel" in str(e.value)
+    path.write_text("[{")
+    with pytest.raises(DawnDataError, match="not valid JSON"):
+        NuScenesSource(root).read_log("scene-0061")

@@ -427,3 +427,22 @@ def test_render_any_camera_and_real_logs():
 def test_ego_box_constants():
     assert (EGO_LENGTH, EGO_WIDTH, EGO_HEIGHT) == (4.084, 1.85, 1.56)
     assert EGO_FIELDS == ("x", "y", "z", "yaw", "vx", "vy", "ax", "ay", "yaw_rate")
+
+
+def test_ego_table_is_causal_and_exact_on_a_circle():
+    from dawn_data.synth.world import _ego_table
+
+    dt, radius, omega = 0.02, 40.0, 0.25  # 10 m/s on a left-hand circle
+    t = np.arange(400) * dt
+    pose = np.stack([radius * np.sin(omega * t), radius * (1 - np.cos(omega * t)), omega * t], -1)
+    sample = 5 + 5 * np.arange(70)
+    table = _ego_table(pose, dt, sample)
+    np.testing.assert_allclose(table[:, 4], radius * omega, rtol=1e-4)  # vx
+    np.testing.assert_allclose(table[:, 5], 0.0, atol=1e-3)  # vy
+    np.testing.assert_allclose(table[:, 7], radius * omega**2, rtol=1e-3)  # centripetal ay
+    np.testing.assert_allclose(table[:, 8], omega, rtol=1e-9)  # yaw rate
+    rng = np.random.default_rng(0)
+    for i in (0, 9, 40):
+        changed = pose.copy()
+        changed[sample[i] + 1 :] += rng.normal(0, 1.0, changed[sample[i] + 1 :].shape)
+        np.testing.assert_array_equal(_ego_table(changed, dt, sample)[: i + 1], table[: i + 1])

@@ -18,8 +18,10 @@ rear axle moves along its heading. Each translation is first moved from the came
 axle (the lever arm rotates with the unknown heading change, solved with it), and the heading
 change of a step is the one whose path, integrated along the arc, has the measured chord
 direction. The heading along a step is first taken as linear in arc length (a circular arc:
-chord at half the turn), then refined with the cubic through the neighbouring steps' headings
-(so a changing curvature does not bias the turn) until the turns converge.
+chord at half the turn), then refined with the cubic through the headings at the step's end and
+the three knots before it (so a changing curvature does not bias the turn), a fixed number of
+times. Only poses up to the step's end enter it: a pose never depends on a later translation,
+so a clip cut after any frame reconstructs the same poses for the frames it keeps.
 
 Standstill. With no motion the direction of motion is undefined and a car cannot turn, so a
 step shorter than STILL_M keeps its heading; a turn is also never larger than `max_curvature`
@@ -28,7 +30,8 @@ heading. Reversing (the rear axle moving backwards) is a chord pointing backward
 
 Ego pose = the vehicle frame of the extrinsic; `rear_axle_x` is the rear axle's x in that
 frame (0: the frame is centred on the rear axle). Velocities, accelerations and yaw rate are
-finite differences of the reconstructed poses. The corpus has no agents, driving commands or
+causal derivatives of the reconstructed poses (`kinematics`): none for the first frame, whose
+past is unknown. The corpus has no agents, driving commands or
 captions: those fields are None. Every clip is train (there is no official split).
 
 Bad input: a clip whose frame folder is absent (a part of the release not downloaded), that
@@ -49,8 +52,9 @@ import cv2
 import numpy as np
 
 from dawn_data.errors import DawnDataError, SkipLog
+from dawn_data.geometry import rotate_from_ego
 from dawn_data.jpeg import jpeg_loader
-from dawn_data.kinematics import ego_dynamics
+from dawn_data.kinematics import causal_ego_dynamics
 from dawn_data.records import Camera, FrameRecord, LogRecord
 from dawn_data.sources.base import Source
 
@@ -205,7 +209,7 @@ def _solve_turns(
     # small-angle solution as the start: r_y / r_x = dpsi / 2 + beta with r = cam - dpsi * (-ly, lx)
     dpsi = np.where(np.abs(den) > 1e-9, (cam[:, 1] - beta * cam[:, 0]) / np.where(den == 0, 1.0, den), 0.0)
     dpsi = np.clip(dpsi, -max_turn, max_turn)
-    for _ in range(NEWTON_ITERATIONS):
+    for _ in range(NEWTON_ITERATIONS):  # always all of them (see reconstruct_poses)
         r = cam - _lever_shift(dpsi, lever)
         c, s = np.cos(dpsi), np.sin(dpsi)
         dr = np.stack([s * lever[0] + c * lever[1], -c * lever[0] + s * lever[1]], -1)  # d r / d dpsi
@@ -215,8 +219,6 @@ def _solve_turns(
         dg = (r[:, 0] * dr[:, 1] - r[:, 1] * dr[:, 0]) / norm2 - 0.5
         step = np.clip(-g / np.where(np.abs(dg) < 1e-12, -0.5, dg), -0.2, 0.2)
         dpsi = np.clip(dpsi + step, -max_turn, max_turn)
-        if np.max(np.abs(step), initial=0.0) < 1e-13:
-            break
     return dpsi
 
 
@@ -234,41 +236,44 @@ def _step_shapes(
 ) -> tuple[np.ndarray, np.ndarray]:
     """Chord angle beyond dpsi / 2 and chord / arc ratio of every step, from the heading cubic.
 
-    Along step k the heading is dpsi_k * u plus the deviation of the cubic through the four
-    knots around the step from its own straight line (u in [0, 1] along the arc), integrated
-    by Gauss-Legendre quadrature.
+    Along step k the heading is dpsi_k * u plus the deviation of the cubic through the last four
+    knots at or before the step's end (pose k + 1) from its own straight line (u in [0, 1] along
+    the arc), integrated by Gauss-Legendre quadrature. A step with three knots behind it uses the
+    quadratic through them; with fewer (the first step) it keeps the circular arc. No knot after
+    the step's end is used.
     """
     half = dpsi / 2.0
     beta = np.zeros(len(s))
     ratio = np.sinc(half / np.pi)  # a circular arc's chord / arc: sin(half) / half
     knots = _knots(S)
-    if len(knots) < 4:
-        return beta, ratio
     Sk, Pk = S[knots], psi[knots]
-    moving = np.flatnonzero(s > 0)
-    mid = S[moving] + s[moving] / 2.0
-    lo = np.clip(np.searchsorted(Sk, mid) - 2, 0, len(knots) - 4)
-    u = Sk[lo[:, None] + np.arange(4)] - S[moving, None]  # (M, 4) knot positions from the step start
-    v = Pk[lo[:, None] + np.arange(4)] - psi[moving, None]  # (M, 4) knot headings from the step start
+    behind = np.searchsorted(knots, np.arange(1, len(S)), side="right")  # knots at or before pose k + 1
+    for m in (3, 4):  # quadratic where only three knots lie behind a step's end, else cubic
+        moving = np.flatnonzero((s > 0) & (np.minimum(behind, 4) == m))
+        if not len(moving):
+            continue
+        lo = behind[moving] - m
+        u = Sk[lo[:, None] + np.arange(m)] - S[moving, None]  # (M, m) knot positions from the step start
+        v = Pk[lo[:, None] + np.arange(m)] - psi[moving, None]  # (M, m) knot headings from the step start
 
-    def cubic(x: np.ndarray) -> np.ndarray:  # Lagrange cubic through (u, v) at x (M, Q)
-        out = np.zeros_like(x)
-        for i in range(4):
-            basis = np.ones_like(x)
-            for j in range(4):
-                if j != i:
-                    basis *= (x - u[:, j, None]) / (u[:, i, None] - u[:, j, None])
-            out += v[:, i, None] * basis
-        return out
+        def poly(x: np.ndarray, u=u, v=v, m=m) -> np.ndarray:  # Lagrange polynomial through (u, v) at x
+            out = np.zeros_like(x)
+            for i in range(m):
+                basis = np.ones_like(x)
+                for j in range(m):
+                    if j != i:
+                        basis *= (x - u[:, j, None]) / (u[:, i, None] - u[:, j, None])
+                out += v[:, i, None] * basis
+            return out
 
-    sm = s[moving, None]
-    x = GAUSS_U[None, :] * sm  # (M, Q) arc positions of the quadrature nodes
-    ends = cubic(np.concatenate([np.zeros_like(sm), sm], 1))  # (M, 2)
-    deviation = cubic(x) - ends[:, :1] - (ends[:, 1:] - ends[:, :1]) * GAUSS_U[None, :]
-    theta = dpsi[moving, None] * GAUSS_U[None, :] + deviation
-    cx, cy = np.cos(theta) @ GAUSS_W, np.sin(theta) @ GAUSS_W
-    beta[moving] = np.arctan2(cy, cx) - half[moving]
-    ratio[moving] = np.hypot(cx, cy)
+        sm = s[moving, None]
+        x = GAUSS_U[None, :] * sm  # (M, Q) arc positions of the quadrature nodes
+        ends = poly(np.concatenate([np.zeros_like(sm), sm], 1))  # (M, 2)
+        deviation = poly(x) - ends[:, :1] - (ends[:, 1:] - ends[:, :1]) * GAUSS_U[None, :]
+        theta = dpsi[moving, None] * GAUSS_U[None, :] + deviation
+        cx, cy = np.cos(theta) @ GAUSS_W, np.sin(theta) @ GAUSS_W
+        beta[moving] = np.arctan2(cy, cx) - half[moving]
+        ratio[moving] = np.hypot(cx, cy)
     return beta, ratio
 
 
@@ -300,23 +305,19 @@ def reconstruct_poses(
         max_turn = np.where(still, 0.0, max_curvature * chord_guess / np.maximum(ratio, 0.5) + 1e-12)
         new = _solve_turns(cam, beta, arm, back, max_turn)
         new[still] = 0.0
-        converged = np.max(np.abs(new - dpsi), initial=0.0) < 1e-12
+        # a fixed number of rounds, not "until converged": a test over the whole clip would make
+        # each pose depend on the frames after it, if only in the last bits
         dpsi = new
         rear = cam - _lever_shift(dpsi, arm)
         s = np.where(still, 0.0, np.hypot(rear[:, 0], rear[:, 1]) / ratio)
         psi = np.concatenate([[0.0], np.cumsum(dpsi)])
-        if converged:
-            break
         S = np.concatenate([[0.0], np.cumsum(s)])
         beta, ratio = _step_shapes(S, psi, s, dpsi)
     rear = np.where(still[:, None], 0.0, cam - _lever_shift(dpsi, arm))  # (N - 1, 2) vehicle frame k
-    c, sn = np.cos(psi[:-1]), np.sin(psi[:-1])
-    world = np.stack([c * rear[:, 0] - sn * rear[:, 1], sn * rear[:, 0] + c * rear[:, 1]], -1)
+    world = np.stack(rotate_from_ego(rear[:, 0], rear[:, 1], psi[:-1]), -1)
     axle_xy = np.vstack([[0.0, 0.0], np.cumsum(world, 0)])  # (N, 2) rear axle, first one at 0
-    c, sn = np.cos(psi), np.sin(psi)
-    origin = axle_xy - np.stack(
-        [c * axle[0], sn * axle[0]], -1
-    )  # the axle sits at `axle` in the vehicle frame
+    # the axle sits at `axle` in the vehicle frame
+    origin = axle_xy - np.stack(rotate_from_ego(axle[0], 0.0, psi), -1)
     origin -= origin[0]
     z = np.concatenate([[0.0], np.cumsum(steps[:, 2])])
     return np.column_stack([origin, z, psi])
@@ -439,7 +440,7 @@ class DrivingDojoSource(Source):
         poses = reconstruct_poses(steps, lever, self.rear_axle_x, self.max_curvature)  # (N, 4)
         start = clip_start_us(log) or 0
         t_us = start + np.round(np.arange(len(frames)) * 1e6 / self.fps).astype(np.int64)
-        d = ego_dynamics(t_us, poses[:, 0], poses[:, 1], poses[:, 3])
+        d = causal_ego_dynamics(t_us, poses[:, 0], poses[:, 1], poses[:, 3])
         dyn = np.column_stack([d[k] for k in ("vx", "vy", "ax", "ay", "yaw_rate")])  # (N, 5)
 
         def value(k: int, j: int) -> float | None:

@@ -6,6 +6,12 @@ frame, so agents are rotated into the global frame here. The logs carry no map p
 come from nuPlan's `maps/LOCATION/VERSION/map.gpkg`, read with sqlite3 and cropped around the
 log's path.
 
+Ego status. Velocity and acceleration are the recorded `ego_dynamic_state` (ego frame); a log
+without it gets the causal derivatives of its poses instead (`kinematics`). The logs record no yaw
+rate: it is the causal derivative of the 2 Hz headings (`kinematics.causal_yaw_rate`), the same
+function the NAVSIM agent adapter applies to the history headings NAVSIM gives an agent, so both
+see one value. The driving command is the recorded one. Nothing is read from a later frame.
+
 Pickles are untrusted: they are loaded with the allow-list unpickler, and every image path they
 name must stay inside `sensor_blobs/SPLIT/`.
 """
@@ -25,9 +31,10 @@ import shapely
 
 from dawn_data.commands import UNKNOWN
 from dawn_data.errors import DawnDataError
+from dawn_data.geometry import quaternion_wxyz_to_matrix, quaternion_wxyz_yaw, wrap_angle
 from dawn_data.jpeg import read_jpeg
+from dawn_data.kinematics import causal_ego_dynamics
 from dawn_data.records import Agent, Camera, FrameRecord, LogRecord, MapLayer
-from dawn_data.rotations import quaternion_matrix, quaternion_yaw
 from dawn_data.safe_pickle import load_pickle
 from dawn_data.sources.base import Source
 
@@ -74,16 +81,6 @@ def split_of_folder(folder: str) -> str:
 
 
 # ---------------------------------------------------------------------------------------------
-# Angles
-
-
-def wrap_angle(a: float) -> float:
-    """Angle in (-pi, pi]."""
-    out = math.remainder(a, 2.0 * math.pi)
-    return math.pi if out == -math.pi else out
-
-
-# ---------------------------------------------------------------------------------------------
 # Field access with errors that name the pickle
 
 
@@ -119,7 +116,9 @@ def _lidar2ego(frame: dict, pkl: Path) -> np.ndarray:
         return _array(frame["lidar2ego"], (4, 4), "lidar2ego", pkl)
     T = np.eye(4)
     if "lidar2ego_rotation" in frame:
-        T[:3, :3] = quaternion_matrix(_array(frame["lidar2ego_rotation"], (4,), "lidar2ego_rotation", pkl))
+        T[:3, :3] = quaternion_wxyz_to_matrix(
+            _array(frame["lidar2ego_rotation"], (4,), "lidar2ego_rotation", pkl)
+        )
     if "lidar2ego_translation" in frame:
         T[:3, 3] = _array(frame["lidar2ego_translation"], (3,), "lidar2ego_translation", pkl)
     return T
@@ -335,14 +334,14 @@ class NavsimSource(Source):
                 for k, f in enumerate(frames)
             ]
         )  # (F, 4) wxyz
-        yaw = np.array([quaternion_yaw(q) for q in quats])
-        yaw_rate = (
-            np.gradient(np.unwrap(yaw), (t_us - t_us[0]) * 1e-6) if len(frames) > 1 else np.full(1, np.nan)
-        )
+        yaw = quaternion_wxyz_yaw(quats)  # (F,)
+        derived = causal_ego_dynamics(t_us, trans[:, 0], trans[:, 1], yaw)  # used where nothing is recorded
 
         # every path is checked before any file is opened
         records = [
-            self._frame(f, k, t_us[k], trans[k], quats[k], yaw[k], yaw_rate[k], blobs, pkl)
+            self._frame(
+                f, k, t_us[k], trans[k], quats[k], yaw[k], {n: v[k] for n, v in derived.items()}, blobs, pkl
+            )
             for k, f in enumerate(frames)
         ]
         camera = self._camera(frames[0], blobs, pkl)
@@ -407,15 +406,16 @@ class NavsimSource(Source):
         trans: np.ndarray,
         quat: np.ndarray,
         yaw: float,
-        yaw_rate: float,
+        derived: dict[str, float],
         blobs: Path,
         pkl: Path,
     ) -> FrameRecord:
         image_path = self._image_path(f, blobs, pkl, k)
         dyn = f.get("ego_dynamic_state")
-        vx = vy = ax = ay = None
         if dyn is not None:
             vx, vy, ax, ay = (float(v) for v in _array(dyn, (4,), f"frame {k} ego_dynamic_state", pkl))
+        else:
+            vx, vy, ax, ay = (derived[n] for n in ("vx", "vy", "ax", "ay"))
         command = None
         if "driving_command" in f:
             one_hot = _array(f["driving_command"], (4,), f"frame {k} driving_command", pkl)
@@ -427,11 +427,11 @@ class NavsimSource(Source):
             ego_z=float(trans[2]),
             ego_yaw=wrap_angle(float(yaw)),
             image=_loader(image_path),
-            ego_vx=vx,
-            ego_vy=vy,
-            ego_ax=ax,
-            ego_ay=ay,
-            ego_yaw_rate=None if not np.isfinite(yaw_rate) else float(yaw_rate),
+            ego_vx=_finite(vx),
+            ego_vy=_finite(vy),
+            ego_ax=_finite(ax),
+            ego_ay=_finite(ay),
+            ego_yaw_rate=_finite(derived["yaw_rate"]),
             driving_command=command,
             agents=self._agents(f, k, trans, quat, yaw, pkl),
             source_token=str(f["token"]) if "token" in f else None,
@@ -458,7 +458,7 @@ class NavsimSource(Source):
         vel = None
         if anns.get("gt_velocity_3d") is not None:
             vel = _array(anns["gt_velocity_3d"], (n, 3), f"frame {k} gt_velocity_3d", pkl)
-        R = quaternion_matrix(quat)
+        R = quaternion_wxyz_to_matrix(quat)
         centres = trans + boxes[:, :3] @ R.T  # (N, 3) global
         if vel is not None:
             vel = vel @ (R @ _lidar2ego(f, pkl)[:3, :3]).T  # lidar frame -> global
@@ -480,6 +480,14 @@ class NavsimSource(Source):
                 )
             )
         return out
+
+
+def _row(columns: dict[str, np.ndarray], k: int) -> dict[str, float]:
+    return {name: float(v[k]) for name, v in columns.items()}
+
+
+def _finite(v: float) -> float | None:
+    return float(v) if math.isfinite(v) else None
 
 
 def _loader(path: Path) -> Callable[[], np.ndarray]:

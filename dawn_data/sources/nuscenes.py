@@ -3,6 +3,15 @@
 One log = one scene; one frame = one keyframe (sample, 2 Hz) of the chosen camera. The devkit
 database is loaded once per process and shared by every `NuScenesSource` on the same root and
 version, because loading the trainval tables takes tens of seconds and gigabytes of memory.
+
+Ego dynamics are what was known at the keyframe's time. Where the corpus has the CAN bus
+expansion, velocity, acceleration and yaw rate are its latest `pose` message at or before the
+keyframe (`nuscenes_can`); otherwise (and for a frame the CAN bus does not cover) they are causal
+derivatives of the ego poses of every sample_data of the scene (cameras, lidar, radars and their
+sweeps: 12-20 Hz per sensor), using no pose after the keyframe. Agent velocities are backward
+differences to the instance's previous annotation. The driving command follows the nuScenes
+planning convention (ST-P3, UniAD): it is derived from the recorded future path (`commands`), the
+one column of this source that looks ahead.
 """
 
 from __future__ import annotations
@@ -16,11 +25,12 @@ import numpy as np
 
 from dawn_data.commands import commands_from_path
 from dawn_data.errors import DawnDataError
+from dawn_data.geometry import quaternion_wxyz_to_matrix, quaternion_wxyz_yaw
 from dawn_data.jpeg import jpeg_loader
-from dawn_data.kinematics import ego_dynamics
+from dawn_data.kinematics import causal_ego_dynamics
 from dawn_data.records import Agent, Camera, FrameRecord, LogRecord, MapLayer
-from dawn_data.rotations import quaternion_matrix, quaternion_yaw
 from dawn_data.sources.base import Source
+from dawn_data.sources.nuscenes_can import scene_pose_messages
 
 TABLES = (
     "category",
@@ -40,6 +50,9 @@ TABLES = (
 # Used when a root holds several versions and none is asked for: the full release first.
 VERSION_PREFERENCE = ("v1.0-trainval", "v1.0-mini", "v1.0-test")
 MAP_BUFFER_M = 100.0
+POSE_MIN_STEP_S = 0.02  # ego poses of different sensors closer than this are not differenced
+AGENT_MAX_GAP_US = 1_500_000  # as the devkit's box_velocity: older annotations give no velocity
+DYNAMICS = ("vx", "vy", "ax", "ay", "yaw_rate")
 
 
 def detect_version(root: Path) -> str:
@@ -105,6 +118,15 @@ def load_devkit(root: str, version: str):  # -> nuscenes.nuscenes.NuScenes
         raise DawnDataError(table_root, f"nuScenes tables do not load: {e}") from None
 
 
+@lru_cache(maxsize=4)
+def _sample_data_of_samples(root: str, version: str) -> dict[str, list[dict]]:
+    """sample token -> every sample_data (all sensors, keyframes and sweeps) that belongs to it."""
+    out: dict[str, list[dict]] = {}
+    for sd in load_devkit(root, version).sample_data:
+        out.setdefault(sd["sample_token"], []).append(sd)
+    return out
+
+
 @lru_cache(maxsize=8)
 def load_map(root: str, location: str):  # -> NuScenesMap | None
     """The map expansion of `location`, or None where the root has none for it."""
@@ -141,6 +163,8 @@ class NuScenesSource(Source):
 
     name = "nuscenes"
 
+    OPTIONS = ("version", "camera")
+
     def __init__(self, root: Path, version: str | None = None, camera: str = "CAM_FRONT", **options: object):
         super().__init__(root, **options)
         self.version = version or detect_version(self.root)
@@ -176,7 +200,7 @@ class NuScenesSource(Source):
     def _camera(self, sd: dict) -> Camera:
         cs = self.nusc.get("calibrated_sensor", sd["calibrated_sensor_token"])
         sensor2ego = np.eye(4)
-        sensor2ego[:3, :3] = quaternion_matrix(cs["rotation"])
+        sensor2ego[:3, :3] = quaternion_wxyz_to_matrix(cs["rotation"])
         sensor2ego[:3, 3] = cs["translation"]
         return Camera(
             name=self.camera,
@@ -186,13 +210,28 @@ class NuScenesSource(Source):
             sensor2ego=sensor2ego,
         )
 
+    def _agent_velocity(self, ann: dict) -> tuple[float | None, float | None]:
+        """Global (vx, vy) from the instance's previous annotation; None where there is none."""
+        if not ann["prev"]:
+            return None, None
+        nusc = self.nusc
+        prev = nusc.get("sample_annotation", ann["prev"])
+        t1 = nusc.get("sample", ann["sample_token"])["timestamp"]
+        t0 = nusc.get("sample", prev["sample_token"])["timestamp"]
+        if not 0 < t1 - t0 <= AGENT_MAX_GAP_US:
+            return None, None
+        dt = (t1 - t0) * 1e-6
+        return (
+            (float(ann["translation"][0]) - float(prev["translation"][0])) / dt,
+            (float(ann["translation"][1]) - float(prev["translation"][1])) / dt,
+        )
+
     def _agents(self, sample_token: str) -> list[Agent]:
         nusc, agents = self.nusc, []
         for ann_token in nusc.get("sample", sample_token)["anns"]:
             ann = nusc.get("sample_annotation", ann_token)
             w, l, h = ann["size"]
-            v = nusc.box_velocity(ann_token)
-            vx, vy = (None, None) if not np.all(np.isfinite(v[:2])) else (float(v[0]), float(v[1]))
+            vx, vy = self._agent_velocity(ann)
             x, y, z = ann["translation"]
             agents.append(
                 Agent(
@@ -204,12 +243,41 @@ class NuScenesSource(Source):
                     length=float(l),
                     width=float(w),
                     height=float(h),
-                    yaw=quaternion_yaw(ann["rotation"]),
+                    yaw=quaternion_wxyz_yaw(ann["rotation"]),
                     vx=vx,
                     vy=vy,
                 )
             )
         return agents
+
+    def _ego_track(self, scene: dict) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Every ego pose of the scene's sample_data, in time order: (P,) us, (P, 2) xy, (P,) yaw."""
+        nusc = self.nusc
+        by_sample = _sample_data_of_samples(str(self.root.resolve()), self.version)
+        poses, token = {}, scene["first_sample_token"]
+        while token:
+            for sd in by_sample.get(token, []):
+                pose = nusc.get("ego_pose", sd["ego_pose_token"])
+                poses.setdefault(int(pose["timestamp"]), pose)  # one pose per stamp: the first listed
+            token = nusc.get("sample", token)["next"]
+        t = np.array(sorted(poses), dtype=np.int64)
+        xy = np.array([poses[int(k)]["translation"][:2] for k in t], dtype=np.float64).reshape(-1, 2)
+        yaw = np.array([quaternion_wxyz_yaw(poses[int(k)]["rotation"]) for k in t], dtype=np.float64)
+        return t, xy, yaw
+
+    def _dynamics(self, scene: dict, t_us: np.ndarray) -> np.ndarray:
+        """(N, 5) vx, vy, ax, ay, yaw rate at the keyframe stamps: CAN bus, else causal pose differences."""
+        track_t, track_xy, track_yaw = self._ego_track(scene)
+        d = causal_ego_dynamics(track_t, track_xy[:, 0], track_xy[:, 1], track_yaw, POSE_MIN_STEP_S)
+        derived = np.stack([d[k] for k in DYNAMICS], axis=1)  # (P, 5)
+        out = derived[np.searchsorted(track_t, t_us)]
+        can = scene_pose_messages(self.root, scene["name"])
+        if can is not None:
+            for i, t in enumerate(t_us):
+                measured = can.at(int(t))
+                if measured is not None:
+                    out[i] = measured
+        return out
 
     def _maps(self, location: str, x: np.ndarray, y: np.ndarray) -> list[MapLayer]:
         """drivable_area (and lane) polygons within MAP_BUFFER_M of the ego path, as WKB."""
@@ -251,12 +319,12 @@ class NuScenesSource(Source):
         poses = [nusc.get("ego_pose", sd["ego_pose_token"]) for sd in keyframes]
         t_us = np.array([p["timestamp"] for p in poses], dtype=np.int64)  # (N,)
         xyz = np.array([p["translation"] for p in poses], dtype=np.float64).reshape(-1, 3)  # (N, 3)
-        yaw = np.array([quaternion_yaw(p["rotation"]) for p in poses])  # (N,)
-        dyn = ego_dynamics(t_us, xyz[:, 0], xyz[:, 1], yaw)
+        yaw = np.array([quaternion_wxyz_yaw(p["rotation"]) for p in poses])  # (N,)
+        dyn = self._dynamics(scene, t_us)  # (N, 5)
         commands = commands_from_path(t_us, xyz[:, 0], xyz[:, 1], yaw)
 
         def value(name: str, i: int) -> float | None:
-            v = float(dyn[name][i])
+            v = float(dyn[i, DYNAMICS.index(name)])
             return v if math.isfinite(v) else None
 
         frames = []

@@ -5,7 +5,8 @@ Layout (v1.0-mini): the 13 tables under `v1.0-mini/`, CAM_FRONT keyframes (2 Hz)
 keyframe point cloud per sample under `samples/LIDAR_TOP/` (the devkit's reference sensor, and
 where `num_lidar_pts` comes from), one semantic-prior PNG per map record under `maps/`, the map
 expansion `maps/expansion/<location>.json` with drivable area and lanes, and the CAN bus
-expansion `can_bus/<scene>_{pose,route}.json`.
+expansion `can_bus/<scene>_{pose,vehicle_monitor,meta,route}.json` (the pose message at the
+simulation rate, 10 Hz, where the release logs it at 50 Hz).
 
 Every token is an md5 of (seed, table, key), so the same seed gives byte-identical files.
 One log per scene; every log of a corpus shares one location and the world's global frame.
@@ -32,6 +33,13 @@ import numpy as np
 from shapely.geometry import LineString, MultiPolygon, Point, Polygon
 from shapely.ops import unary_union
 
+from dawn_data.geometry import (
+    from_ego_frame,
+    matrix_to_quaternion_wxyz,
+    to_ego_frame,
+    yaw_matrix,
+    yaw_to_quaternion_wxyz,
+)
 from dawn_data.records import Agent, Camera
 from dawn_data.sources.nuscenes import TABLES
 from dawn_data.staging import staged_folder
@@ -147,19 +155,8 @@ def scene_names(logs: int) -> list[str]:
 
 
 def yaw_quaternion(yaw: float) -> list[float]:
-    """wxyz quaternion of a rotation by `yaw` about z."""
-    return [math.cos(yaw / 2.0), 0.0, 0.0, math.sin(yaw / 2.0)]
-
-
-def matrix_quaternion(R: np.ndarray) -> list[float]:
-    """wxyz unit quaternion (w >= 0) of a (3, 3) rotation matrix."""
-    m = np.asarray(R, dtype=np.float64)
-    w = math.sqrt(max(0.0, 1.0 + m[0, 0] + m[1, 1] + m[2, 2])) / 2.0
-    x = math.copysign(math.sqrt(max(0.0, 1.0 + m[0, 0] - m[1, 1] - m[2, 2])) / 2.0, m[2, 1] - m[1, 2])
-    y = math.copysign(math.sqrt(max(0.0, 1.0 - m[0, 0] + m[1, 1] - m[2, 2])) / 2.0, m[0, 2] - m[2, 0])
-    z = math.copysign(math.sqrt(max(0.0, 1.0 - m[0, 0] - m[1, 1] + m[2, 2])) / 2.0, m[1, 0] - m[0, 1])
-    q = np.array([w, x, y, z])
-    return [float(v) for v in q / np.linalg.norm(q)]
+    """wxyz quaternion of a rotation by `yaw` about z, as the tables store it."""
+    return [float(v) for v in yaw_to_quaternion_wxyz(yaw)]
 
 
 def map_location(world_location: str | None) -> str:
@@ -180,9 +177,7 @@ def box_points(agent: Agent, n: int = 3) -> np.ndarray:
         agent.width,
         agent.height,
     ]
-    c, s = math.cos(agent.yaw), math.sin(agent.yaw)
-    x = agent.x + c * g[:, 0] - s * g[:, 1]
-    y = agent.y + s * g[:, 0] + c * g[:, 1]
+    x, y = from_ego_frame(g[:, 0], g[:, 1], agent.x, agent.y, agent.yaw)
     return np.stack([x, y, agent.z + g[:, 2]], axis=1)
 
 
@@ -193,9 +188,8 @@ def visibility_token(agent: Agent, ego: np.ndarray, camera: Camera) -> str:
     camera and no occlusion test, so the fraction is that of 27 box points in the front view.
     """
     pts = box_points(agent)  # (27, 3) global
-    c, s = math.cos(ego[3]), math.sin(ego[3])
-    dx, dy, dz = pts[:, 0] - ego[0], pts[:, 1] - ego[1], pts[:, 2] - ego[2]
-    in_ego = np.stack([c * dx + s * dy, -s * dx + c * dy, dz, np.ones(len(pts))])  # (4, 27)
+    ex, ey = to_ego_frame(pts[:, 0], pts[:, 1], ego[0], ego[1], ego[3])
+    in_ego = np.stack([ex, ey, pts[:, 2] - ego[2], np.ones(len(pts))])  # (4, 27)
     cam = np.linalg.inv(camera.sensor2ego) @ in_ego  # (4, 27) camera frame, z forward
     depth = cam[2]
     with np.errstate(divide="ignore", invalid="ignore"):
@@ -237,16 +231,13 @@ def lidar_sweep(ego: np.ndarray, agents: list[Agent]) -> tuple[np.ndarray, np.nd
     with np.errstate(divide="ignore", invalid="ignore"):
         t_best = np.where(rays[:, 2] < 0, -origin[2] / rays[:, 2], np.inf)
     hit = np.full(len(rays), -1)  # -1 ground, else agent index
-    c, s = math.cos(ego[3]), math.sin(ego[3])
     for b, a in enumerate(agents):
         dx, dy = a.x - ego[0], a.y - ego[1]
         if math.hypot(dx, dy) > LIDAR_RANGE_M + math.hypot(a.length, a.width):
             continue
         # Ray origin and directions in the box frame, then the slab test.
-        centre = np.array([c * dx + s * dy, -s * dx + c * dy, a.z - ego[2]])
-        yaw = a.yaw - ego[3]
-        cb, sb = math.cos(yaw), math.sin(yaw)
-        rot = np.array([[cb, sb, 0.0], [-sb, cb, 0.0], [0.0, 0.0, 1.0]])  # ego -> box
+        centre = np.array([*to_ego_frame(a.x, a.y, ego[0], ego[1], ego[3]), a.z - ego[2]])
+        rot = yaw_matrix(a.yaw - ego[3]).T  # ego -> box
         o = rot @ (origin - centre)
         d = rays @ rot.T
         half = np.array([a.length, a.width, a.height]) / 2.0
@@ -596,7 +587,7 @@ def add_log(
         token=cam_cs,
         sensor_token=tables.sensor_token[CAMERA],
         translation=[float(v) for v in camera.sensor2ego[:3, 3]],
-        rotation=matrix_quaternion(camera.sensor2ego[:3, :3]),
+        rotation=[float(v) for v in matrix_to_quaternion_wxyz(camera.sensor2ego[:3, :3])],
         camera_intrinsic=[[float(v) for v in row] for row in camera.intrinsics],
     )
     lidar_cs = token(seed, "calibrated_sensor", index, LIDAR)
@@ -711,7 +702,8 @@ def add_log(
 
 
 def can_bus_pose(sim: SynthLog) -> list[dict]:
-    """CAN bus `pose` messages at the simulation rate: global pose, ego-frame dynamics."""
+    """CAN bus `pose` messages at the simulation rate (the release logs 50 Hz): global position and
+    wxyz orientation, ego-frame velocity, acceleration and angular velocity, measured at `utime`."""
     out = []
     for j in range(sim.n):
         x, y, z, yaw, vx, vy, ax, ay, yaw_rate = (float(v) for v in sim.ego[j])
@@ -726,6 +718,62 @@ def can_bus_pose(sim: SynthLog) -> list[dict]:
             }
         )
     return out
+
+
+def can_bus_vehicle_monitor(sim: SynthLog) -> list[dict]:
+    """CAN bus `vehicle_monitor` messages at 2 Hz, with the fields the world knows: speed in km/h
+    (0.01 resolution), yaw rate in deg/s (0.1 resolution), turn signals (the world uses none)."""
+    every = max(1, round(sim.hz / KEYFRAME_HZ))
+    return [
+        {
+            "utime": int(sim.t_us[j]),
+            "vehicle_speed": round(float(np.hypot(sim.ego[j, 4], sim.ego[j, 5])) * 3.6, 2),
+            "yaw_rate": round(math.degrees(float(sim.ego[j, 8])), 1),
+            "left_signal": 0,
+            "right_signal": 0,
+        }
+        for j in range(0, sim.n, every)
+    ]
+
+
+def can_bus_meta(messages: dict[str, list[dict]]) -> dict:
+    """The `meta` summary of each message type: count, frequency, time span and the statistics of
+    every numeric field's values and of the differences of consecutive values."""
+    out = {}
+    for name, rows in messages.items():
+        utime = np.array([m["utime"] for m in rows], dtype=np.int64)
+        span = float(utime[-1] - utime[0]) / 1e6 if len(utime) > 1 else 0.0
+        stats = {}
+        for key in rows[0]:
+            if key == "utime":
+                continue
+            values = np.array([m[key] for m in rows], dtype=np.float64)
+            diffs = np.diff(values, axis=0) if len(values) > 1 else np.zeros_like(values[:1])
+
+            def summary(a: np.ndarray) -> dict[str, list[float] | float]:
+                return {
+                    stat: np.round(getattr(np, stat)(a, axis=0), 6).tolist()
+                    for stat in ("max", "mean", "min", "std")
+                }
+
+            stats[key] = {**summary(values), **{f"diff_{k}": v for k, v in summary(diffs).items()}}
+        out[name] = {
+            "message_count": len(rows),
+            "message_freq": round((len(rows) - 1) / span, 3) if span > 0 else 0.0,
+            "timespan": round(span, 3),
+            "var_stats": stats,
+        }
+    return out
+
+
+def write_can_bus(root: Path, scene: str, sim: SynthLog) -> None:
+    """The scene's CAN bus expansion files, named as the devkit's NuScenesCanBus opens them."""
+    messages = {"pose": can_bus_pose(sim), "vehicle_monitor": can_bus_vehicle_monitor(sim)}
+    for name, rows in messages.items():
+        dump_json(root / "can_bus" / f"{scene}_{name}.json", rows)
+    dump_json(root / "can_bus" / f"{scene}_meta.json", can_bus_meta(messages))
+    route = [[float(x), float(y)] for x, y in sim.road.centerline]
+    dump_json(root / "can_bus" / f"{scene}_route.json", route)
 
 
 def dump_json(path: Path, obj: object, indent: int | None = None) -> None:
@@ -790,10 +838,7 @@ def _write_corpus(root: Path, logs: int, seconds: float, seed: int, image_size: 
         drivable, lanes, markings = road_layers(sim)
         expansion.add_road(drivable, lanes, markings)
         drivable_all.extend(polygons_of(drivable))
-        dump_json(root / "can_bus" / f"{scene}_pose.json", can_bus_pose(sim))
-        dump_json(
-            root / "can_bus" / f"{scene}_route.json", [[float(x), float(y)] for x, y in sim.road.centerline]
-        )
+        write_can_bus(root, scene, sim)
 
     # The devkit's map masks put the global origin at the bottom-left pixel: the canvas spans
     # from (0, 0) to beyond every road.

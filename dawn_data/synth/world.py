@@ -25,6 +25,8 @@ from dataclasses import dataclass, field
 import numpy as np
 import shapely
 
+from dawn_data.geometry import causal_derivative, rotate_to_ego
+from dawn_data.geometry import wrap_angle as _wrap
 from dawn_data.records import Agent
 
 EGO_LENGTH, EGO_WIDTH, EGO_HEIGHT = 4.084, 1.85, 1.56  # ego box; the ego pose is the box centre on the ground
@@ -364,10 +366,6 @@ def _paint(rng: np.random.Generator) -> tuple[int, int, int]:
     return tuple(int(c) for c in np.clip(base + rng.normal(0, 8, 3), 0, 255))
 
 
-def _wrap(a: np.ndarray) -> np.ndarray:
-    return (a + np.pi) % (2 * np.pi) - np.pi
-
-
 FREE_ROAD_DECEL = 3.0  # m/s^2: the hardest a driver slows on an open road to meet a lower desired speed
 JERK_UP, JERK_DOWN = 4.0, 15.0  # m/s^3: how fast drivers change acceleration (braking is quicker)
 
@@ -571,21 +569,27 @@ def _parked_cars(rng: np.random.Generator, road: Road, n: int, new_id) -> list[T
 
 def _ego_table(pose: np.ndarray, dt: float, sample: np.ndarray) -> np.ndarray:
     """(F, 3) finely sampled x, y, yaw -> (N, 9) EGO_FIELDS at `sample`, dynamics by differentiating
-    the pose: velocity and acceleration of the box centre in the ego frame, and the yaw rate."""
+    the pose causally (each fine step from itself and the steps before it, never a later one):
+    velocity and acceleration of the box centre in the ego frame, and the yaw rate.
+
+    The simulation starts one log step before the first sample; at 50 Hz and above that is a single
+    fine step, too little past for an acceleration at the first sample, which then takes the value
+    of the first fine step that has one (one fine step later).
+    """
+    t = np.arange(len(pose)) * dt
     yaw = np.unwrap(pose[:, 2])
-    vel = np.gradient(pose[:, :2], dt, axis=0)
-    acc = np.gradient(vel, dt, axis=0)
-    c, s = np.cos(yaw)[:, None], np.sin(yaw)[:, None]
-
-    def to_ego(v: np.ndarray) -> np.ndarray:
-        return np.concatenate([c * v[:, :1] + s * v[:, 1:], -s * v[:, :1] + c * v[:, 1:]], -1)
-
+    vel = causal_derivative(t, pose[:, :2])  # (F, 2) global
+    acc = causal_derivative(t, vel)
+    yaw_rate = causal_derivative(t, yaw)
+    for signal in (vel, acc, yaw_rate):
+        first = int(np.argmax(np.all(np.isfinite(signal.reshape(len(t), -1)), axis=1)))
+        signal[:first] = signal[first]
     ego = np.zeros((len(sample), len(EGO_FIELDS)))
     ego[:, 0:2] = pose[sample, :2]
     ego[:, 3] = _wrap(yaw[sample])
-    ego[:, 4:6] = to_ego(vel)[sample]
-    ego[:, 6:8] = to_ego(acc)[sample]
-    ego[:, 8] = np.gradient(yaw, dt)[sample]
+    ego[:, 4:6] = np.stack(rotate_to_ego(vel[:, 0], vel[:, 1], yaw), -1)[sample]
+    ego[:, 6:8] = np.stack(rotate_to_ego(acc[:, 0], acc[:, 1], yaw), -1)[sample]
+    ego[:, 8] = yaw_rate[sample]
     return ego
 
 
@@ -639,7 +643,7 @@ def simulate_log(seed: int, index: int, seconds: float = 20.0, hz: float = 10.0)
             onc = onc - np.interp(onc, s_grid, onc_speed) * dt
 
     def states_from(pose: np.ndarray) -> np.ndarray:  # (F, 3) fine x, y, yaw -> (N, 5)
-        v = np.gradient(pose[:, :2], dt, axis=0)
+        v = causal_derivative(np.arange(len(pose)) * dt, pose[:, :2])  # velocity from the past only
         return np.concatenate([pose[sample, :2], _wrap(pose[sample, 2:3]), v[sample]], -1)
 
     def brake_from(speed: np.ndarray) -> np.ndarray:  # (F,) fine speed -> (N,) brake lights on
