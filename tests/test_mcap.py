@@ -10,6 +10,7 @@ from pathlib import Path
 
 import cv2
 import numpy as np
+import polars as pl
 import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
@@ -252,7 +253,10 @@ def test_synth_convert_index_validate_round_trip(dataset):
     assert len(ds.windows(4, 12, 1)) == 2 * (40 - 4 - 12 + 1)
     for row in ds.logs.iter_rows(named=True):
         assert row["source"] == "mcap" and row["split"] == "train" and row["resample_gaps"] == 0
-        assert "1 of 200 images outside the pose stream's time range dropped" in row["description"]
+        assert (
+            "1 of 200 images without a pose (with a velocity) at most 0.5 s before them dropped"
+            in (row["description"])
+        )
         assert row["date"] == "2018-06-26"
     frames = ds.frames()
     for col in ("agents", "driving_command", "caption"):
@@ -277,13 +281,19 @@ def test_ego_poses_match_ground_truth_over_20s(dataset):
         assert err.max() < 0.05
         assert np.abs(yaw_err).max() < 1e-3
         assert np.abs(fr["ego_z"].to_numpy()).max() < 1e-9
-        # json: finite differences of 50 Hz poses; ros2: the odometry twist
+        # json: causal derivatives of the 50 Hz poses (the first frame's pose is the stream's second:
+        # a velocity, no acceleration yet); ros2: the odometry twist. Both are those of the latest
+        # pose before the image (10-30 ms earlier), dead-reckoned to it.
         tol = {"ego_vx": 0.01, "ego_vy": 0.01, "ego_yaw_rate": 1e-3, "ego_ax": 0.5, "ego_ay": 0.1}
         if index == 1:
-            tol.update(ego_vx=1e-3, ego_vy=1e-3, ego_ax=0.05, ego_ay=0.05)
+            tol.update(ego_vx=2e-3, ego_vy=2e-3, ego_ax=0.1, ego_ay=0.05)
+        else:
+            assert fr["ego_ax"][0] is None and fr["ego_ax"].null_count() == 1
         for col, j in (("ego_vx", 4), ("ego_vy", 5), ("ego_ax", 6), ("ego_ay", 7), ("ego_yaw_rate", 8)):
-            assert np.abs(fr[col].to_numpy() - world.ego[i, j]).max() < tol[col], col
-    assert max(worst.values()) < 0.002  # interpolation at 50 Hz is far inside the 5 cm budget
+            got = fr[col].cast(pl.Float64).fill_null(np.nan).to_numpy()
+            ok = ~np.isnan(got)
+            assert np.abs(got[ok] - world.ego[i[ok], j]).max() < tol[col], col
+    assert max(worst.values()) < 0.002  # dead reckoning over 10-30 ms is far inside the 5 cm budget
 
 
 def test_camera_calibration_extrinsics_and_pixels(dataset):
@@ -410,7 +420,7 @@ def test_default_pose_topic_skips_static_transforms_and_picks_base_frame(tmp_pat
         McapSource(src, base_frame="axle").read_log("tf")
 
 
-def test_interpolation_is_linear_and_takes_the_short_way_round(tmp_path):
+def test_the_pose_at_an_image_is_the_latest_before_it_dead_reckoned(tmp_path):
     t_pose = _ms(0, 100, 200)
     yaws = [3.0, -3.0, -2.9]  # +0.283 rad through +-pi, then +0.1
     poses = [
@@ -425,22 +435,40 @@ def test_interpolation_is_linear_and_takes_the_short_way_round(tmp_path):
     )
     rec = McapSource(src).read_log("r")
     f = rec.frames
-    assert [x.timestamp_us for x in f] == [(T0_NS + ms * 10**6) // 1000 for ms in (25, 150, 200)]
-    assert "2 of 5 images outside the pose stream's time range dropped" in rec.description
-    assert (f[0].ego_x, f[0].ego_y, f[0].ego_z) == pytest.approx((2.5, -1.0, 0.5))
-    assert f[1].ego_x == pytest.approx(15.0)
-    d = 2 * math.pi - 6.0
-    assert f[0].ego_yaw == pytest.approx(3.0 + 0.25 * d)
-    assert f[1].ego_yaw == pytest.approx(-3.0 + 0.05)
-    # no twist: yaw rate by central differences of the unwrapped yaw, interpolated at 25 ms
-    rate_0, rate_100 = d / 0.1, (d + 0.1) / 0.2
-    assert f[0].ego_yaw_rate == pytest.approx(0.75 * rate_0 + 0.25 * rate_100)
-    # global velocity (100, -40) m/s seen from the heading of each pose, then interpolated
-    vx = [100 * math.cos(y) - 40 * math.sin(y) for y in (3.0, 3.0 + d)]
-    vy = [-100 * math.sin(y) - 40 * math.cos(y) for y in (3.0, 3.0 + d)]
-    assert (f[0].ego_vx, f[0].ego_vy) == pytest.approx(
-        (0.75 * vx[0] + 0.25 * vx[1], 0.75 * vy[0] + 0.25 * vy[1])
+    # -50 ms has no pose before it; 25 ms only the first pose, which has no velocity yet
+    assert [x.timestamp_us for x in f] == [(T0_NS + ms * 10**6) // 1000 for ms in (150, 200, 250)]
+    assert "2 of 5 images without a pose" in rec.description
+    d = 2 * math.pi - 6.0  # the short way round from 3.0 to -3.0
+    # at 150 ms: the pose at 100 ms with its backward difference, global (100, -40) m/s and d / 0.1
+    # rad/s, advanced 50 ms along the arc's mean heading
+    rate = d / 0.1
+    step = np.array([100.0, -40.0]) * 0.05
+    turn = rate * 0.025
+    moved = [
+        math.cos(turn) * step[0] - math.sin(turn) * step[1],
+        math.sin(turn) * step[0] + math.cos(turn) * step[1],
+    ]
+    assert (f[0].ego_x, f[0].ego_y, f[0].ego_z) == pytest.approx((10.0 + moved[0], -4.0 + moved[1], 0.5))
+    assert f[0].ego_yaw == pytest.approx(math.remainder(3.0 + d + rate * 0.05, 2 * math.pi))
+    assert f[0].ego_yaw_rate == pytest.approx(rate)
+    assert f[0].ego_ax is None  # two poses: a velocity, no acceleration yet
+    vx = 100 * math.cos(3.0 + d) - 40 * math.sin(3.0 + d)  # global velocity seen from the heading at 100 ms
+    vy = -100 * math.sin(3.0 + d) - 40 * math.cos(3.0 + d)
+    assert (f[0].ego_vx, f[0].ego_vy) == pytest.approx((vx, vy))
+    # at 200 ms exactly on a pose: the pose itself; the rate uses the three poses up to it
+    assert (f[1].ego_x, f[1].ego_y) == pytest.approx((20.0, -8.0)) and f[1].ego_yaw == pytest.approx(-2.9)
+    unwrapped = np.array([3.0, 3.0 + d, 3.0 + d + 0.1])
+    expected = np.polyder(np.polyfit([0.0, 0.1, 0.2], unwrapped, 2))
+    assert f[1].ego_yaw_rate == pytest.approx(np.polyval(expected, 0.2))
+    # a frame uses nothing stamped after it: the recording without the last pose gives frame 0 alike
+    short = tmp_path / "short"
+    short.mkdir()
+    _json_mcap(
+        short / "r.mcap",
+        {"/cam": ("foxglove.CompressedImage", images[:3]), "/p": ("foxglove.PoseInFrame", poses[:2])},
     )
+    g = McapSource(short).read_log("r").frames
+    assert len(g) == 1 and (g[0].ego_x, g[0].ego_vx, g[0].ego_yaw) == (f[0].ego_x, f[0].ego_vx, f[0].ego_yaw)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -574,7 +602,7 @@ def test_images_outside_the_pose_stream_skip_the_log(tmp_path):
             "/p": ("foxglove.PoseInFrame", _poses(_ms(500, 600))),
         },
     )
-    with pytest.raises(SkipLog, match="no image inside the pose stream"):
+    with pytest.raises(SkipLog, match="no image has a pose before it"):
         McapSource(src).read_log("late")
 
 
@@ -601,7 +629,10 @@ def test_a_corrupt_image_is_an_error_when_it_is_loaded(tmp_path):
     images[1][1]["data"] = base64.b64encode(_jpeg()[:-40]).decode()
     _json_mcap(
         src / "cut.mcap",
-        {"/cam": ("foxglove.CompressedImage", images), "/p": ("foxglove.PoseInFrame", _poses(_ms(0, 200)))},
+        {
+            "/cam": ("foxglove.CompressedImage", images),
+            "/p": ("foxglove.PoseInFrame", _poses(_ms(0, 50, 100))),
+        },
     )
     rec = McapSource(src).read_log("cut")
     assert rec.frames[0].image().shape == (16, 32, 3)

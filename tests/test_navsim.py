@@ -22,7 +22,7 @@ from hypothesis import strategies as st
 
 from dawn_data.commands import commands_from_path
 from dawn_data.errors import DawnDataError
-from dawn_data.kinematics import causal_yaw_rate
+from dawn_data.kinematics import causal_yaw_rate, seconds
 from dawn_data.safe_pickle import load_pickle, loads_pickle, resolve_allowed
 from dawn_data.sources import get_source
 from dawn_data.sources.navsim import NavsimSource, split_of_folder
@@ -290,7 +290,7 @@ def test_read_log_equals_world(corpus, sims):
         # causal derivative of the 2 Hz headings (the recorded ones and those before them)
         np.testing.assert_allclose(got[1:, 8], truth[1:, 8], atol=0.02)
         t_us = np.array([f.timestamp_us for f in frames])
-        np.testing.assert_allclose(got[:, 8], causal_yaw_rate(t_us, got[:, 3]), atol=1e-12)
+        np.testing.assert_allclose(got[:, 8], causal_yaw_rate(seconds(t_us), got[:, 3]), atol=1e-12)
         expected_cmd = commands_from_path(sim.t_us[::5], truth[:, 0], truth[:, 1], truth[:, 3])
         assert [f.driving_command for f in frames] == [int(c) for c in expected_cmd]
         assert [f.timestamp_us for f in frames] == [int(t) for t in sim.t_us[::5]]

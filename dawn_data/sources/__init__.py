@@ -11,7 +11,7 @@ SOURCES: dict[str, str] = {
     "navsim": "dawn_data.sources.navsim:NavsimSource",
     "covla": "dawn_data.sources.covla:CovlaSource",
     "drivingdojo": "dawn_data.sources.drivingdojo:DrivingDojoSource",
-    "mcap": "dawn_data.sources.mcap:McapSource",
+    "mcap": "dawn_data.sources.mcap.source:McapSource",
 }
 
 

@@ -22,7 +22,10 @@ or from the steering angle through a kinematic bicycle (`wheelbase`, `steer_rati
 path assumes no lateral slip at the reference point). Position integrates the ego-frame velocity
 (`velocities_calib`, or vEgo straight ahead) rotated into the local frame with the
 endpoint-corrected trapezoid rule, dp = h/2 (g0 + g1) + h^2/12 (g0' - g1'), which is fourth-order
-accurate; g' uses the calibrated accelerations where present, finite differences otherwise.
+accurate; g' uses the calibrated accelerations where present, causal derivatives otherwise (the
+step to frame k + 1 reads nothing after it). A pose therefore uses only the states up to its own
+frame, and so does every dynamics field: the recorded vEgo / aEgo / calibrated values, or (yaw
+rate from headings alone) the causal derivative of the heading, null for the first frame.
 `pose=ecef` instead places `positions_ecef` on the tangent plane of the first position (east, north,
 up), with headings from `orientations_ned`.
 
@@ -51,6 +54,8 @@ import av
 import numpy as np
 
 from dawn_data.errors import DawnDataError, SkipLog
+from dawn_data.geometry import rotate_from_ego
+from dawn_data.kinematics import causal_rate
 from dawn_data.records import Camera, FrameRecord, LogRecord
 from dawn_data.sources.base import Source
 
@@ -274,10 +279,17 @@ def read_captions(path: Path) -> list[CaptionRecord]:
 # Poses
 
 
-def _rot2(psi: np.ndarray, v: np.ndarray) -> np.ndarray:
-    """(N, 2) ego-frame vectors rotated by headings psi (N,) into the local frame."""
-    c, s = np.cos(psi), np.sin(psi)
-    return np.stack([c * v[:, 0] - s * v[:, 1], s * v[:, 0] + c * v[:, 1]], axis=1)
+def _step_rates(t: np.ndarray, f: np.ndarray) -> np.ndarray:
+    """Causal derivatives of samples f (N, ...) for the trapezoid's end corrections.
+
+    The first sample has no past; the step from it to the second may read the second (the pose it
+    yields is at the second's time), so it borrows that sample's derivative.
+    """
+    if len(t) < 2:
+        return np.zeros_like(f)
+    df = causal_rate(t, f)
+    df[0] = df[1]
+    return df
 
 
 def integrate_corrected_trapezoid(t: np.ndarray, f: np.ndarray, df: np.ndarray) -> np.ndarray:
@@ -299,7 +311,8 @@ def integrate_path(
 
     The heading is `yaw` (N,) where given, else yaw0 plus the integral of `yaw_rate` (N,). The
     velocity's time derivative in the local frame uses the ego-frame kinematic `acceleration` (N, 2)
-    where given (g' = R(yaw) a), finite differences of the local-frame velocity otherwise.
+    where given (g' = R(yaw) a), causal derivatives of the local-frame velocity otherwise. Pose k
+    depends on the samples 0..k only.
     """
     t = np.asarray(t, dtype=np.float64)
     velocity = np.asarray(velocity, dtype=np.float64)
@@ -307,14 +320,14 @@ def integrate_path(
         if yaw_rate is None:
             raise ValueError("need a heading or a yaw rate")
         w = np.asarray(yaw_rate, dtype=np.float64)
-        dw = np.gradient(w, t) if len(t) > 1 else np.zeros_like(w)
-        yaw = yaw0 + integrate_corrected_trapezoid(t, w, dw)
+        yaw = yaw0 + integrate_corrected_trapezoid(t, w, _step_rates(t, w))
     yaw = np.unwrap(np.asarray(yaw, dtype=np.float64))
-    g = _rot2(yaw, velocity)  # (N, 2) local-frame velocity
+    g = np.stack(rotate_from_ego(velocity[:, 0], velocity[:, 1], yaw), axis=1)  # (N, 2) local frame
     if acceleration is not None:
-        dg = _rot2(yaw, np.asarray(acceleration, dtype=np.float64))
+        acceleration = np.asarray(acceleration, dtype=np.float64)
+        dg = np.stack(rotate_from_ego(acceleration[:, 0], acceleration[:, 1], yaw), axis=1)
     else:
-        dg = np.gradient(g, t, axis=0) if len(t) > 1 else np.zeros_like(g)
+        dg = _step_rates(t, g)
     xy = integrate_corrected_trapezoid(t, g, dg)
     return xy[:, 0], xy[:, 1], yaw
 
@@ -620,7 +633,7 @@ class CovlaSource(Source):
             x, y, yaw = integrate_path(t, velocity, yaw, yaw_rate, acceleration, yaw0)
             z = np.zeros_like(x)
         if yaw_rate is None:
-            yaw_rate = np.gradient(yaw, t) if len(t) > 1 else np.full(len(t), np.nan)
+            yaw_rate = causal_rate(t, yaw)
         if acceleration is not None:
             ax, ay = acceleration[:, 0], acceleration[:, 1]
         else:

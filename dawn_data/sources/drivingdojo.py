@@ -54,7 +54,7 @@ import numpy as np
 from dawn_data.errors import DawnDataError, SkipLog
 from dawn_data.geometry import rotate_from_ego
 from dawn_data.jpeg import jpeg_loader
-from dawn_data.kinematics import causal_ego_dynamics
+from dawn_data.kinematics import causal_ego_dynamics, seconds
 from dawn_data.records import Camera, FrameRecord, LogRecord
 from dawn_data.sources.base import Source
 
@@ -440,7 +440,7 @@ class DrivingDojoSource(Source):
         poses = reconstruct_poses(steps, lever, self.rear_axle_x, self.max_curvature)  # (N, 4)
         start = clip_start_us(log) or 0
         t_us = start + np.round(np.arange(len(frames)) * 1e6 / self.fps).astype(np.int64)
-        d = causal_ego_dynamics(t_us, poses[:, 0], poses[:, 1], poses[:, 3])
+        d = causal_ego_dynamics(seconds(t_us), poses[:, 0], poses[:, 1], poses[:, 3])
         dyn = np.column_stack([d[k] for k in ("vx", "vy", "ax", "ay", "yaw_rate")])  # (N, 5)
 
         def value(k: int, j: int) -> float | None:

@@ -33,7 +33,7 @@ from dawn_data.commands import UNKNOWN
 from dawn_data.errors import DawnDataError
 from dawn_data.geometry import quaternion_wxyz_to_matrix, quaternion_wxyz_yaw, wrap_angle
 from dawn_data.jpeg import read_jpeg
-from dawn_data.kinematics import causal_ego_dynamics
+from dawn_data.kinematics import causal_ego_dynamics, seconds
 from dawn_data.records import Agent, Camera, FrameRecord, LogRecord, MapLayer
 from dawn_data.safe_pickle import load_pickle
 from dawn_data.sources.base import Source
@@ -335,7 +335,8 @@ class NavsimSource(Source):
             ]
         )  # (F, 4) wxyz
         yaw = quaternion_wxyz_yaw(quats)  # (F,)
-        derived = causal_ego_dynamics(t_us, trans[:, 0], trans[:, 1], yaw)  # used where nothing is recorded
+        # used where the log records nothing (no ego_dynamic_state), and for the yaw rate
+        derived = causal_ego_dynamics(seconds(t_us), trans[:, 0], trans[:, 1], yaw)
 
         # every path is checked before any file is opened
         records = [

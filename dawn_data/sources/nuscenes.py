@@ -27,7 +27,7 @@ from dawn_data.commands import commands_from_path
 from dawn_data.errors import DawnDataError
 from dawn_data.geometry import quaternion_wxyz_to_matrix, quaternion_wxyz_yaw
 from dawn_data.jpeg import jpeg_loader
-from dawn_data.kinematics import causal_ego_dynamics
+from dawn_data.kinematics import causal_ego_dynamics, seconds
 from dawn_data.records import Agent, Camera, FrameRecord, LogRecord, MapLayer
 from dawn_data.sources.base import Source
 from dawn_data.sources.nuscenes_can import scene_pose_messages
@@ -268,7 +268,7 @@ class NuScenesSource(Source):
     def _dynamics(self, scene: dict, t_us: np.ndarray) -> np.ndarray:
         """(N, 5) vx, vy, ax, ay, yaw rate at the keyframe stamps: CAN bus, else causal pose differences."""
         track_t, track_xy, track_yaw = self._ego_track(scene)
-        d = causal_ego_dynamics(track_t, track_xy[:, 0], track_xy[:, 1], track_yaw, POSE_MIN_STEP_S)
+        d = causal_ego_dynamics(seconds(track_t), track_xy[:, 0], track_xy[:, 1], track_yaw, POSE_MIN_STEP_S)
         derived = np.stack([d[k] for k in DYNAMICS], axis=1)  # (P, 5)
         out = derived[np.searchsorted(track_t, t_us)]
         can = scene_pose_messages(self.root, scene["name"])
