@@ -23,6 +23,7 @@ class PatternSource(Source):
     """Logs of a straight drive at 10 Hz with one agent; frame k's image is pattern_image(k)."""
 
     name = "pattern"
+    OPTIONS = ("hz",)
     LOGS = {"log-a": 60, "log-b": 45, "log-short": 6, "log-empty": 0}
 
     def list_logs(self) -> list[str]:

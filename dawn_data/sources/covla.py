@@ -484,11 +484,6 @@ class CovlaSource(Source):
         **options: object,
     ) -> None:
         super().__init__(root, **options)
-        if options:
-            raise DawnDataError(
-                root,
-                f"unknown CoVLA option(s) {', '.join(sorted(options))}; known: {', '.join(self.OPTIONS)}",
-            )
         self.pose = _choice("pose", pose, ("odometry", "ecef"), self.root)
         self.yaw = _choice("yaw", yaw, ("auto", "orientation", "yaw_rate", "steering"), self.root)
         self.command = _choice("command", command, ("blinkers", "none"), self.root)

@@ -352,6 +352,7 @@ class DrivingDojoSource(Source):
     """Clips of a DrivingDojo release (or of the synthetic corpus written in its format)."""
 
     name = "drivingdojo"
+    OPTIONS = ("fps", "rear_axle_x", "hfov_deg", "max_curvature")
 
     def __init__(
         self,
@@ -362,13 +363,7 @@ class DrivingDojoSource(Source):
         max_curvature: float | str = DEFAULT_MAX_CURVATURE,
         **options: object,
     ) -> None:
-        if options:
-            raise DawnDataError(
-                None,
-                f"unknown drivingdojo option(s) {', '.join(sorted(options))}; "
-                "known: fps, rear_axle_x, hfov_deg, max_curvature",
-            )
-        super().__init__(root)
+        super().__init__(root, **options)
         self.fps = _float_option("fps", fps, 0.0)
         self.rear_axle_x = _float_option("rear_axle_x", rear_axle_x)
         self.hfov_deg = _float_option("hfov_deg", hfov_deg, 0.0, 180.0)

@@ -260,11 +260,12 @@ class NavsimSource(Source):
     """NAVSIM / OpenScene: logs are "SPLIT/LOG" (the folder under `navsim_logs/` and the pickle's stem)."""
 
     name = "navsim"
+    OPTIONS = ("split_dirs", "camera", "maps_root")
 
     def __init__(
         self,
         root: Path,
-        split_dirs: list[str] | None = None,
+        split_dirs: list[str] | str | None = None,
         camera: str = "CAM_F0",
         maps_root: Path | None = None,
         **options: object,
@@ -273,6 +274,8 @@ class NavsimSource(Source):
         if camera not in CAMERAS:
             raise DawnDataError(root, f"unknown camera {camera!r}; NAVSIM cameras: {', '.join(CAMERAS)}")
         self.camera = camera
+        if isinstance(split_dirs, str):  # from the command line: "trainval" or "mini,test"
+            split_dirs = [s.strip() for s in split_dirs.split(",") if s.strip()]
         self.split_dirs = list(split_dirs) if split_dirs else None
         self.logs_root = self.root / "navsim_logs"
         self.blobs_root = self.root / "sensor_blobs"

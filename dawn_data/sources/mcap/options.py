@@ -40,10 +40,9 @@ class McapOptions:
 
     @classmethod
     def parse(cls, options: dict[str, object], root: Path) -> McapOptions:
-        known = set(cls.__dataclass_fields__)
-        unknown = sorted(set(options) - known)
-        if unknown:
-            raise DawnDataError(root, f"unknown mcap option(s) {unknown}; known: {', '.join(sorted(known))}")
+        unknown = sorted(set(options) - set(cls.__dataclass_fields__))
+        if unknown:  # McapSource refuses them first; this guards direct use
+            raise DawnDataError(root, f"unknown mcap option(s) {', '.join(unknown)}")
         get = options.get
         text = lambda k: None if get(k) in (None, "") else str(get(k))  # noqa: E731
         return cls(

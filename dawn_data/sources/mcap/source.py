@@ -20,6 +20,7 @@ _UNSAFE = re.compile(r"[^A-Za-z0-9._-]")
 
 class McapSource(Source):
     name = "mcap"
+    OPTIONS = tuple(McapOptions.__dataclass_fields__)
 
     def __init__(self, root: Path, **options: object) -> None:
         super().__init__(root, **options)
