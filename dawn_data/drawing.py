@@ -12,6 +12,7 @@ import cv2
 import numpy as np
 
 from dawn_data.dataset import Dataset
+from dawn_data.staging import atomic_path
 from dawn_data.targets import poses_in_frame
 
 EGO_LENGTH, EGO_WIDTH = 4.084, 1.85
@@ -132,13 +133,9 @@ def label(image: np.ndarray, text: str) -> None:
 
 def write_png(path, image: np.ndarray) -> None:
     """RGB image -> PNG, written to a temporary sibling and renamed."""
-    from pathlib import Path
-
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp.png")
-    cv2.imwrite(str(tmp), cv2.cvtColor(image, cv2.COLOR_RGB2BGR))
-    tmp.replace(path)
+    with atomic_path(path, keep_suffix=True) as tmp:
+        if not cv2.imwrite(str(tmp), cv2.cvtColor(image, cv2.COLOR_RGB2BGR)):
+            raise OSError(f"{path}: PNG could not be written")
 
 
 def contact_sheet(tiles: list[np.ndarray], columns: int = 2) -> np.ndarray:

@@ -23,7 +23,6 @@ from __future__ import annotations
 
 import hashlib
 import json
-import os
 import struct
 from dataclasses import dataclass, field
 from datetime import datetime, timezone
@@ -37,6 +36,7 @@ import pyarrow as pa
 from dawn_data.dataset import Dataset
 from dawn_data.errors import DawnDataError
 from dawn_data.schema import arrow_schema
+from dawn_data.staging import atomic_path, temporary_sibling
 from dawn_data.writer import write_json_atomic, write_table_atomic
 
 FORMAT = "dawn-latent-cache"
@@ -90,13 +90,11 @@ def write_safetensors(
         offset += data.nbytes
     blob = json.dumps(header, separators=(",", ":")).encode("utf-8")
     blob += b" " * (-len(blob) % 8)  # the data buffer starts 8-byte aligned
-    tmp = path.with_name(f".{path.name}.tmp")
-    with open(tmp, "wb") as f:
+    with atomic_path(path) as tmp, open(tmp, "wb") as f:
         f.write(struct.pack("<Q", len(blob)))
         f.write(blob)
         for name in sorted(arrays):
             f.write(np.ascontiguousarray(arrays[name][0]).tobytes())
-    os.replace(tmp, path)
 
 
 def read_safetensors_header(path: Path) -> tuple[dict[str, Any], int]:
@@ -308,8 +306,7 @@ def open_for_writing(
             write_json_atomic(plan.manifest(complete=False), manifest_path)
     mine = plan.shards_of_rank(rank, world)
     for shard in mine:  # partial writes of a killed run
-        tmp = shard_path(cache, shard)
-        tmp.with_name(f".{tmp.name}.tmp").unlink(missing_ok=True)
+        temporary_sibling(shard_path(cache, shard)).unlink(missing_ok=True)
     return [s for s in mine if not shard_is_complete(cache, plan, s)]
 
 

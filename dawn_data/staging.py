@@ -1,4 +1,10 @@
-"""Building a folder beside its destination and renaming it into place when complete."""
+"""Writing files and folders atomically: build a temporary sibling, rename it into place when complete.
+
+Readers see either the old file (or folder) or the complete new one, never a half-written one, and
+a failure leaves no temporary behind. Temporaries are hidden siblings named `.NAME.tmp` (or
+`.STEM.tmp.SUFFIX` where a writer infers the format from the suffix), on the same file system as
+the destination so that the final rename is atomic.
+"""
 
 from __future__ import annotations
 
@@ -7,6 +13,41 @@ import shutil
 from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
+
+
+def temporary_sibling(path: Path, keep_suffix: bool = False) -> Path:
+    """The hidden temporary beside `path` that an atomic write of it goes through."""
+    path = Path(path)
+    name = f".{path.stem}.tmp{path.suffix}" if keep_suffix else f".{path.name}.tmp"
+    return path.with_name(name)
+
+
+@contextmanager
+def atomic_path(path: Path, keep_suffix: bool = False) -> Iterator[Path]:
+    """Yield a temporary sibling of `path` to write; on success it replaces `path`, on failure it goes.
+
+    `keep_suffix` keeps the destination's suffix last, for writers that choose the format by it
+    (image and plot files).
+    """
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = temporary_sibling(path, keep_suffix)
+    try:
+        yield tmp
+        os.replace(tmp, path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+
+
+def write_bytes_atomic(path: Path, data: bytes) -> None:
+    with atomic_path(path) as tmp:
+        tmp.write_bytes(data)
+
+
+def write_text_atomic(path: Path, text: str) -> None:
+    with atomic_path(path) as tmp:
+        tmp.write_text(text, encoding="utf-8")
 
 
 @contextmanager

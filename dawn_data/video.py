@@ -19,6 +19,7 @@ import av
 import numpy as np
 
 from dawn_data.errors import DawnDataError
+from dawn_data.staging import temporary_sibling
 
 DEFAULT_CODEC = "libx264"
 DEFAULT_GOP = 8
@@ -42,7 +43,7 @@ class VideoWriter:
         if width % 2 or height % 2:
             raise ValueError(f"video size must be even for yuv420p, got {width}x{height}")
         self.path = Path(path)
-        self.tmp = self.path.with_name(f".{self.path.name}.tmp")
+        self.tmp = temporary_sibling(self.path)
         self.tmp.parent.mkdir(parents=True, exist_ok=True)
         self.width, self.height = width, height
         self._container = av.open(str(self.tmp), mode="w", format="mp4")

@@ -24,6 +24,7 @@ import pyarrow.parquet as pq
 
 from dawn_data import __version__
 from dawn_data.schema import SCHEMA_VERSION, arrow_schema
+from dawn_data.staging import atomic_path, write_text_atomic
 
 FRAMES_PER_FILE = 200_000
 PARQUET_OPTIONS = {"compression": "zstd", "compression_level": 3, "write_statistics": True}
@@ -35,10 +36,8 @@ def staging_dir(out: Path) -> Path:
 
 def write_table_atomic(table: pa.Table, path: Path) -> None:
     """Write a Parquet file to a temporary sibling and rename it into place."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp")
-    pq.write_table(table, tmp, **PARQUET_OPTIONS)
-    os.replace(tmp, path)
+    with atomic_path(path) as tmp:
+        pq.write_table(table, tmp, **PARQUET_OPTIONS)
 
 
 def _finite(obj: Any) -> Any:
@@ -53,12 +52,7 @@ def _finite(obj: Any) -> Any:
 
 
 def write_json_atomic(obj: Any, path: Path) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_text(
-        json.dumps(_finite(obj), indent=2, sort_keys=True, allow_nan=False) + "\n", encoding="utf-8"
-    )
-    os.replace(tmp, path)
+    write_text_atomic(path, json.dumps(_finite(obj), indent=2, sort_keys=True, allow_nan=False) + "\n")
 
 
 @dataclass

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import json
-import os
 from pathlib import Path
 
 import torch
@@ -11,6 +10,7 @@ from safetensors import SafetensorError, safe_open
 from safetensors.torch import load_file, save_file
 
 from dawn_data.errors import DawnDataError
+from dawn_data.staging import atomic_path
 from dawn_model.config import ModelConfig, model_from_dict, to_dict
 from dawn_model.dawn import DAWN
 
@@ -22,9 +22,8 @@ def save_model(model: DAWN, path: str | Path) -> None:
     path = Path(path)
     tensors = {k: v.detach().contiguous().cpu() for k, v in model.state_dict().items()}
     metadata = {"format": FORMAT, "config": json.dumps(to_dict(model.cfg))}
-    tmp = path.with_name(path.name + ".tmp")
-    save_file(tensors, str(tmp), metadata=metadata)
-    os.replace(tmp, path)
+    with atomic_path(path) as tmp:
+        save_file(tensors, str(tmp), metadata=metadata)
 
 
 def read_config(path: str | Path) -> ModelConfig | None:

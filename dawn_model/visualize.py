@@ -19,6 +19,7 @@ from dawn_data.drawing import (
     label,
     write_png,
 )
+from dawn_data.staging import atomic_path
 from dawn_model.evaluate import EvalWindows, Plans
 
 UPSCALE_TO = 512  # front views narrower than this are enlarged so the drawn paths stay legible
@@ -103,9 +104,9 @@ def plot_metric_vs_rounds(rows: dict[str, dict[str, float]], metric: str, path: 
     ax.set_title(title)
     ax.grid(alpha=0.3)
     fig.tight_layout()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp.png")
-    fig.savefig(tmp)
-    plt.close(fig)
-    tmp.replace(path)
+    try:
+        with atomic_path(path, keep_suffix=True) as tmp:
+            fig.savefig(tmp)
+    finally:
+        plt.close(fig)
     return path

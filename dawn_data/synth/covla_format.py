@@ -31,7 +31,6 @@ from __future__ import annotations
 
 import json
 import math
-import os
 from datetime import datetime, timezone
 from fractions import Fraction
 from pathlib import Path
@@ -41,7 +40,7 @@ import numpy as np
 
 from dawn_data.commands import to_ego_frame
 from dawn_data.records import Camera
-from dawn_data.staging import staged_folder
+from dawn_data.staging import atomic_path, staged_folder
 from dawn_data.synth import render
 from dawn_data.synth.world import EGO_WHEELBASE, SynthLog, simulate_log
 
@@ -363,32 +362,31 @@ class _Scene:
 
 def write_hevc(path: Path, frames, width: int, height: int, fps: int = FPS) -> int:
     """Encode RGB frames (H, W, 3) uint8 as an H.265 MP4; single-threaded so bytes are reproducible."""
-    tmp = path.with_name(f".{path.name}.tmp")
-    container = av.open(str(tmp), mode="w", format="mp4")
     count = 0
-    try:
-        stream = container.add_stream("libx265", rate=Fraction(fps))
-        stream.width, stream.height, stream.pix_fmt = width, height, "yuv420p"
-        stream.time_base = Fraction(1, fps)
-        stream.thread_count = 1
-        stream.options = {
-            "crf": str(VIDEO_CRF),
-            "g": str(VIDEO_GOP),
-            "preset": "ultrafast",  # synthetic pictures: speed over compression
-            "x265-params": "pools=none:frame-threads=1:log-level=error",
-        }
-        container.metadata["encoder"] = ""
-        for img in frames:
-            vf = av.VideoFrame.from_ndarray(np.ascontiguousarray(img), format="rgb24")
-            vf.pts = count
-            count += 1
-            for packet in stream.encode(vf):
+    with atomic_path(path) as tmp:
+        container = av.open(str(tmp), mode="w", format="mp4")
+        try:
+            stream = container.add_stream("libx265", rate=Fraction(fps))
+            stream.width, stream.height, stream.pix_fmt = width, height, "yuv420p"
+            stream.time_base = Fraction(1, fps)
+            stream.thread_count = 1
+            stream.options = {
+                "crf": str(VIDEO_CRF),
+                "g": str(VIDEO_GOP),
+                "preset": "ultrafast",  # synthetic pictures: speed over compression
+                "x265-params": "pools=none:frame-threads=1:log-level=error",
+            }
+            container.metadata["encoder"] = ""
+            for img in frames:
+                vf = av.VideoFrame.from_ndarray(np.ascontiguousarray(img), format="rgb24")
+                vf.pts = count
+                count += 1
+                for packet in stream.encode(vf):
+                    container.mux(packet)
+            for packet in stream.encode():
                 container.mux(packet)
-        for packet in stream.encode():
-            container.mux(packet)
-    finally:
-        container.close()
-    os.replace(tmp, path)
+        finally:
+            container.close()
     return count
 
 

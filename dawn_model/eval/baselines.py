@@ -21,6 +21,7 @@ import numpy as np
 import torch
 from torch import nn
 
+from dawn_data.staging import atomic_path
 from dawn_model.eval.scenes import Scene, SceneBatch, stack_scenes
 
 NUM_COMMANDS = 4
@@ -178,10 +179,9 @@ class EgoStatusMLP:
             "hidden": self.hidden,
             "seed": self.seed,
         }
-        tmp = path.with_name(f".{path.name}.tmp")
         state = {k: v.contiguous() for k, v in self.model.state_dict().items()}
-        save_file(state, str(tmp), metadata={"ego_status_mlp": json.dumps(meta)})
-        tmp.replace(path)
+        with atomic_path(path) as tmp:
+            save_file(state, str(tmp), metadata={"ego_status_mlp": json.dumps(meta)})
 
     @classmethod
     def load(cls, path: str | Path) -> EgoStatusMLP:

@@ -8,10 +8,11 @@ from __future__ import annotations
 
 import json
 import math
-import os
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
+
+from dawn_data.staging import write_text_atomic
 
 Results = Mapping[str, Mapping[str, float]]
 
@@ -44,13 +45,6 @@ def markdown_table(results: Results, columns: Sequence[str] | None = None, digit
     return "\n".join(lines) + "\n"
 
 
-def _write_atomic(path: Path, text: str) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_text(text, encoding="utf-8")
-    os.replace(tmp, path)
-
-
 def write_report(
     results: Results,
     out: str | Path,
@@ -79,8 +73,8 @@ def write_report(
     text = (f"# {title}\n\n" if title else "") + markdown_table(results, cols, digits)
     if notes:
         text += "\n" + "".join(f"- {n}\n" for n in notes)
-    _write_atomic(json_path, json.dumps(payload, indent=2, allow_nan=True) + "\n")
-    _write_atomic(md_path, text)
+    write_text_atomic(json_path, json.dumps(payload, indent=2, allow_nan=True) + "\n")
+    write_text_atomic(md_path, text)
     return json_path, md_path
 
 
