@@ -10,17 +10,10 @@ from __future__ import annotations
 
 import numpy as np
 
+from dawn_data.geometry import to_ego_frame
+
 LEFT, STRAIGHT, RIGHT, UNKNOWN = 0, 1, 2, 3
 LATERAL_THRESHOLD_M = 2.0
-
-
-def to_ego_frame(
-    x: np.ndarray, y: np.ndarray, ox: float, oy: float, oyaw: float
-) -> tuple[np.ndarray, np.ndarray]:
-    """Global points -> the ego frame at pose (ox, oy, oyaw): x forward, y left."""
-    dx, dy = np.asarray(x) - ox, np.asarray(y) - oy
-    c, s = np.cos(oyaw), np.sin(oyaw)
-    return c * dx + s * dy, -s * dx + c * dy
 
 
 def commands_from_path(

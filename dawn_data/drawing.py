@@ -12,8 +12,8 @@ import cv2
 import numpy as np
 
 from dawn_data.dataset import Dataset
+from dawn_data.geometry import box_corners, poses_in_frame
 from dawn_data.staging import atomic_path
-from dawn_data.targets import poses_in_frame
 
 EGO_LENGTH, EGO_WIDTH = 4.084, 1.85
 GROUND_TRUTH = (40, 220, 40)
@@ -31,13 +31,6 @@ def project_ground(points_ego: np.ndarray, K: np.ndarray, sensor2ego: np.ndarray
     uvw = (K @ cam[front].T).T
     px[front] = uvw[:, :2] / uvw[:, 2:3]
     return px
-
-
-def box_corners(x: float, y: float, yaw: float, length: float, width: float) -> np.ndarray:
-    """(4, 2) corners of a box footprint."""
-    c, s = np.cos(yaw), np.sin(yaw)
-    local = np.array([[1, 1], [1, -1], [-1, -1], [-1, 1]]) * [length / 2, width / 2]
-    return local @ np.array([[c, s], [-s, c]]) + [x, y]
 
 
 def draw_path_on_image(

@@ -4,19 +4,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from dawn_data.commands import to_ego_frame
+from dawn_data.geometry import poses_in_frame, wrap_angle
 
-
-def wrap_angle(a: np.ndarray | float) -> np.ndarray:
-    return (np.asarray(a) + np.pi) % (2 * np.pi) - np.pi
-
-
-def poses_in_frame(
-    x: np.ndarray, y: np.ndarray, yaw: np.ndarray, ox: float, oy: float, oyaw: float
-) -> np.ndarray:
-    """Global poses -> (N, 3) (x forward, y left, yaw) in the ego frame of pose (ox, oy, oyaw)."""
-    lx, ly = to_ego_frame(x, y, ox, oy, oyaw)
-    return np.stack([lx, ly, wrap_angle(np.asarray(yaw) - oyaw)], axis=-1)
+__all__ = ["future_trajectory", "poses_in_frame", "wrap_angle"]  # the frame maths lives in geometry
 
 
 def future_trajectory(ego: np.ndarray, anchor: int, num_poses: int, step: int = 1) -> np.ndarray:

@@ -53,11 +53,15 @@ class VideoWriter:
         stream.pix_fmt = "yuv420p"
         stream.time_base = 1 / rate
         # Single-threaded and fixed options so the same frames always give the same bytes (resume
-        # must reproduce files exactly); no B-frames so that pts order = decode order.
+        # must reproduce files exactly); no B-frames so that pts order = decode order. No look-ahead
+        # (rate control, macroblock tree, scene cuts): frame k is then encoded from frames 0..k
+        # only, so the pixels a model reads up to an anchor do not depend on the frames after it.
         stream.thread_count = 1
         stream.options = {"crf": str(crf), "g": str(gop), "bf": "0", "threads": "1"}
         if codec == "libx264":
-            stream.options["x264-params"] = "sliced-threads=0:lookahead-threads=1"
+            stream.options["x264-params"] = (
+                "sliced-threads=0:lookahead-threads=1:rc-lookahead=0:mbtree=0:scenecut=0:sync-lookahead=0"
+            )
         self._stream = stream
         self._count = 0
         # Strip encoder/creation-time metadata that would make bytes differ between runs.

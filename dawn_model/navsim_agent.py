@@ -12,7 +12,10 @@ The agent asks NAVSIM for the front camera (CAM_F0) over the 4 history frames an
 its `AgentInput` into the inputs DAWN is trained on - a (4, 256, 512, 3) uint8 clip resized the way
 the dataset converter resizes (`dawn_data.image.resize_cover`), and the ego status (velocity,
 acceleration, yaw rate, driving command, history poses) - and returns the 8 planned poses
-(0.5 s apart, rear-axle frame) as a NAVSIM `Trajectory`.
+(0.5 s apart, rear-axle frame) as a NAVSIM `Trajectory`. The ego status goes through the code path
+the converter and training use (`dawn_data.ego_status`): NAVSIM's recorded velocity and
+acceleration, the converter's causal yaw rate of the history headings, the same past poses, so a
+model scored by NAVSIM sees the inputs it was trained and evaluated on.
 
 This module imports without navsim; only asking for `DawnNavsimAgent` needs it. The conversion
 functions below work on any objects shaped like NAVSIM's (`agent_input.ego_statuses[i].ego_pose`,
@@ -32,6 +35,7 @@ from typing import Any
 import numpy as np
 
 from dawn_data.commands import UNKNOWN
+from dawn_data.ego_status import EGO_STATUS_COLUMNS, navsim_frames, status_vector
 from dawn_data.image import resize_cover
 
 NUM_HISTORY = 4
@@ -51,9 +55,15 @@ class EgoStatusInput:
 
     velocity: np.ndarray  # (2,) vx, vy (m/s)
     acceleration: np.ndarray  # (2,) ax, ay (m/s^2)
-    yaw_rate: float  # rad/s, from the last two history headings
+    yaw_rate: float  # rad/s, the causal derivative of the history headings (as the converter's)
     command: int  # 0 left, 1 straight, 2 right, 3 unknown
     history: np.ndarray  # (H, 3) history poses (x, y, yaw), the last one (0, 0, 0)
+    features: np.ndarray  # (H, 5) every history frame's EGO_STATUS_COLUMNS
+
+    def vector(self, ego_features: list[str], history_poses: int) -> np.ndarray:
+        """(E + 3 P,) float32: the model's ego status input, built as training builds it."""
+        columns = [EGO_STATUS_COLUMNS.index(f) for f in ego_features]
+        return status_vector(self.features[:, columns], self.history, len(self.history) - 1, history_poses)
 
 
 PlanFn = Callable[[np.ndarray, EgoStatusInput, int], np.ndarray]  # (clip, status, command) -> (8, 3)
@@ -97,14 +107,19 @@ def ego_status_input(agent_input: Any, num_frames: int = NUM_HISTORY, dt: float 
     history = np.stack([np.asarray(s.ego_pose, dtype=np.float64).reshape(3) for s in statuses])
     if np.abs(history[-1]).max() > 1e-3:
         raise ValueError(f"the current ego pose must be the origin of the local frame, got {history[-1]}")
-    current = statuses[-1]
-    dyaw = (history[-1, 2] - history[-2, 2] + np.pi) % (2 * np.pi) - np.pi if len(history) > 1 else 0.0
+    features, history = navsim_frames(
+        history,
+        np.stack([np.asarray(s.ego_velocity, dtype=np.float64).reshape(2) for s in statuses]),
+        np.stack([np.asarray(s.ego_acceleration, dtype=np.float64).reshape(2) for s in statuses]),
+        dt,
+    )
     return EgoStatusInput(
-        velocity=np.asarray(current.ego_velocity, dtype=np.float64).reshape(2),
-        acceleration=np.asarray(current.ego_acceleration, dtype=np.float64).reshape(2),
-        yaw_rate=float(dyaw / dt),
-        command=command_index(current.driving_command),
+        velocity=features[-1, 0:2].copy(),
+        acceleration=features[-1, 2:4].copy(),
+        yaw_rate=float(features[-1, 4]),
+        command=command_index(statuses[-1].driving_command),
         history=history,
+        features=features,
     )
 
 

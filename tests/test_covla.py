@@ -13,10 +13,10 @@ import pytest
 from hypothesis import HealthCheck, assume, given, settings
 from hypothesis import strategies as st
 
-from dawn_data.commands import to_ego_frame
 from dawn_data.convert import ConvertOptions, convert
 from dawn_data.dataset import Dataset
 from dawn_data.errors import DawnDataError, SkipLog
+from dawn_data.geometry import to_ego_frame
 from dawn_data.image import resize_cover
 from dawn_data.resample import resample_indices
 from dawn_data.sources.covla import (

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import shapely
 
-from dawn_data.commands import to_ego_frame
+from dawn_data.geometry import to_ego_frame
 from dawn_data.synth.render import ASPHALT, SHOULDER, camera, front_camera, render
 from dawn_data.synth.world import (
     EGO_FIELDS,

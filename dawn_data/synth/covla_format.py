@@ -38,7 +38,7 @@ from pathlib import Path
 import av
 import numpy as np
 
-from dawn_data.commands import to_ego_frame
+from dawn_data.geometry import to_ego_frame
 from dawn_data.records import Camera
 from dawn_data.staging import atomic_path, staged_folder
 from dawn_data.synth import render

@@ -9,6 +9,10 @@ carries these two rows:
   added) from velocity, acceleration, yaw rate, the one-hot driving command and the history
   poses to the future poses; inputs and targets are standardised with training statistics,
   trained with Adam on an L1 loss.
+
+Both read the ego status of the evaluation scenes, which is the converter's (measured at the
+anchor or derived from earlier samples only, `dawn_data.ego_status`): the same inputs the model
+gets. A value the source lacks (NaN) is zero for the baselines.
 """
 
 from __future__ import annotations
@@ -49,7 +53,7 @@ def constant_velocity(
 
 def constant_velocity_scenes(scenes: Sequence[Scene] | SceneBatch, num_poses: int) -> np.ndarray:
     batch = scenes if isinstance(scenes, SceneBatch) else stack_scenes(scenes)
-    return constant_velocity(batch.velocity, batch.yaw_rate, num_poses)
+    return constant_velocity(np.nan_to_num(batch.velocity), np.nan_to_num(batch.yaw_rate), num_poses)
 
 
 def ego_status_features(batch: SceneBatch) -> np.ndarray:
@@ -57,9 +61,8 @@ def ego_status_features(batch: SceneBatch) -> np.ndarray:
     command = np.zeros((len(batch), NUM_COMMANDS))
     command[np.arange(len(batch)), np.clip(batch.command, 0, NUM_COMMANDS - 1)] = 1.0
     history = batch.history[:, :-1].reshape(len(batch), -1)  # the anchor pose is always (0, 0, 0)
-    return np.concatenate(
-        [batch.velocity, batch.acceleration, batch.yaw_rate[:, None], command, history], axis=1
-    ).astype(np.float32)
+    status = np.concatenate([batch.velocity, batch.acceleration, batch.yaw_rate[:, None]], axis=1)
+    return np.concatenate([np.nan_to_num(status), command, history], axis=1).astype(np.float32)
 
 
 class _MLP(nn.Module):

@@ -65,8 +65,9 @@ from numpy.lib.stride_tricks import sliding_window_view
 from shapely.geometry import LineString
 
 from dawn_data.errors import DawnDataError
+from dawn_data.geometry import box_corners, rotate_to_ego
 from dawn_model.eval.reference_planner import IDMConfig, hermite_path, idm_proposals
-from dawn_model.eval.scenes import AgentTracks, Scene, agent_tracks, box_corners
+from dawn_model.eval.scenes import AgentTracks, Scene, agent_tracks
 
 METRICS = ("NC", "DAC", "EP", "TTC", "C", "PDMS")
 
@@ -158,16 +159,17 @@ def ego_states(
 ) -> np.ndarray:
     """(K, T, 3) dense rear-axle poses -> (K, T, 7) states x, y, yaw, vx, vy, ax, ay (body frame).
 
-    The first state carries the recorded velocity and acceleration (the vehicle's actual state);
-    later ones come from finite differences of the poses. Lateral acceleration is speed x yaw
+    The first state carries the recorded velocity and acceleration (the vehicle's actual state, as
+    the ego status gives it; a value the source lacks counts as zero); later ones come from finite
+    differences of the poses. Lateral acceleration is speed x yaw
     rate, or zero when `lateral_acceleration` is False (as in NAVSIM's bicycle model).
     """
     K, T, _ = poses.shape
     yaw = np.unwrap(poses[..., 2], axis=1)
+    velocity0, acceleration0 = np.nan_to_num(velocity0), np.nan_to_num(acceleration0)
+    # the planned trajectory is differentiated as a whole: it is an output, not an input
     v_world = np.gradient(poses[..., :2], step_s, axis=1)  # (K, T, 2)
-    c, s = np.cos(yaw), np.sin(yaw)
-    vx = c * v_world[..., 0] + s * v_world[..., 1]
-    vy = -s * v_world[..., 0] + c * v_world[..., 1]
+    vx, vy = rotate_to_ego(v_world[..., 0], v_world[..., 1], yaw)
     vx[:, 0], vy[:, 0] = velocity0[0], velocity0[1]
     ax = np.gradient(vx, step_s, axis=1)
     ax[:, 0] = acceleration0[0]
@@ -500,7 +502,7 @@ def reference_for(inputs: PDMSInputs, config: PDMSConfig = PDMSConfig()) -> Refe
     scene = inputs.scene
     proposals = idm_proposals(
         scene.route,
-        float(scene.velocity[0]),
+        float(np.nan_to_num(scene.velocity[0])),
         scene.speeds,
         inputs.polygons,
         inputs.tracks.state,

@@ -11,9 +11,9 @@ frame to the end of its log, which the PDMS reference planner follows).
 metric cache interpolates its 2 Hz annotations. `stack_scenes` gathers the ego status of many
 windows into arrays for the vectorised baselines and metrics.
 
-Fields a source lacks are filled from the recorded poses (finite differences) where that is
-well defined: velocity from the last two history poses, acceleration from the last three, yaw rate
-from the last two headings; a missing command is 3 (unknown).
+The ego status is read as the converter wrote it, through `dawn_data.ego_status` (the code path
+training and the NAVSIM agent adapter use too): nothing is filled in or re-derived here, and a
+value the source lacks stays NaN. A missing command is 3 (unknown).
 """
 
 from __future__ import annotations
@@ -27,8 +27,9 @@ import shapely
 
 from dawn_data.commands import UNKNOWN
 from dawn_data.dataset import Dataset, windows_filename
+from dawn_data.ego_status import anchor_status
 from dawn_data.errors import DawnDataError
-from dawn_data.targets import poses_in_frame, wrap_angle
+from dawn_data.geometry import box_corners, poses_in_frame, rotate_to_ego, to_ego_frame, wrap_angle
 
 MAP_LAYERS = ("drivable_area", "lane", "intersection")
 AGENT_RADIUS_M = 120.0  # boxes farther than this from the anchor at every frame cannot matter in 4-5 s
@@ -99,7 +100,7 @@ class Scene:
     dt: float  # seconds between frames (0.5 at 2 Hz)
     history: np.ndarray  # (H, 3) recorded poses of the history frames; the last is (0, 0, 0)
     future: np.ndarray  # (F, 3) recorded poses of the window's future frames
-    velocity: np.ndarray  # (2,) ego vx, vy (m/s) in the anchor frame
+    velocity: np.ndarray  # (2,) ego vx, vy (m/s) in the anchor frame; NaN where the source has none
     acceleration: np.ndarray  # (2,) ego ax, ay (m/s^2)
     yaw_rate: float  # rad/s
     command: int  # 0 left, 1 straight, 2 right, 3 unknown
@@ -184,16 +185,12 @@ def _boxes_in_frame(agents: list | None, ox: float, oy: float, oyaw: float, radi
     )
     keep = np.hypot(raw[:, 0] - ox, raw[:, 1] - oy) <= radius
     raw = raw[keep]
-    c, s = np.cos(oyaw), np.sin(oyaw)
-    dx, dy = raw[:, 0] - ox, raw[:, 1] - oy
     box = np.empty_like(raw)
-    box[:, BOX_X] = c * dx + s * dy
-    box[:, BOX_Y] = -s * dx + c * dy
+    box[:, BOX_X], box[:, BOX_Y] = to_ego_frame(raw[:, 0], raw[:, 1], ox, oy, oyaw)
     box[:, BOX_YAW] = wrap_angle(raw[:, 2] - oyaw)
     box[:, BOX_LENGTH] = raw[:, 3]
     box[:, BOX_WIDTH] = raw[:, 4]
-    box[:, BOX_VX] = c * raw[:, 5] + s * raw[:, 6]
-    box[:, BOX_VY] = -s * raw[:, 5] + c * raw[:, 6]
+    box[:, BOX_VX], box[:, BOX_VY] = rotate_to_ego(raw[:, 5], raw[:, 6], oyaw)
     idx = np.flatnonzero(keep)
     return Boxes(
         np.array([agents[i]["track_id"] for i in idx], dtype=object),
@@ -206,31 +203,13 @@ def _geoms_in_frame(geoms: list, ox: float, oy: float, oyaw: float, clip: float)
     """Global shapely geometries -> the frame of pose (ox, oy, oyaw), clipped to +-clip metres."""
     if not geoms:
         return []
-    c, s = np.cos(oyaw), np.sin(oyaw)
 
     def to_frame(xy: np.ndarray) -> np.ndarray:  # (N, 2) global -> (N, 2) local
-        dx, dy = xy[:, 0] - ox, xy[:, 1] - oy
-        return np.stack([c * dx + s * dy, -s * dx + c * dy], axis=1)
+        return np.stack(to_ego_frame(xy[:, 0], xy[:, 1], ox, oy, oyaw), axis=1)
 
     local = shapely.transform(np.asarray(geoms, dtype=object), to_frame)
     clipped = shapely.clip_by_rect(local, -clip, -clip, clip, clip)
     return [g for g in clipped if not g.is_empty and g.area > 0]
-
-
-def _status_with_fallbacks(row: dict, history: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray, float]:
-    """Anchor velocity, acceleration and yaw rate; missing values from the history poses."""
-    vel = np.array([row["ego_vx"], row["ego_vy"]], dtype=np.float64)
-    acc = np.array([row["ego_ax"], row["ego_ay"]], dtype=np.float64)
-    yaw_rate = row["ego_yaw_rate"]
-    # (H, 2) history velocities in the anchor frame, by backward differences
-    hv = np.diff(history[:, :2], axis=0) / dt if len(history) > 1 else np.zeros((0, 2))
-    if np.isnan(vel).any():
-        vel = hv[-1] if len(hv) else np.zeros(2)
-    if np.isnan(acc).any():
-        acc = (hv[-1] - hv[-2]) / dt if len(hv) > 1 else np.zeros(2)
-    if yaw_rate is None or np.isnan(yaw_rate):
-        yaw_rate = float(wrap_angle(history[-1, 2] - history[-2, 2]) / dt) if len(history) > 1 else 0.0
-    return vel, acc, float(yaw_rate)
 
 
 def _route(ego: np.ndarray, first: int, anchor: int) -> np.ndarray:
@@ -274,7 +253,7 @@ def scenes_from_log(
         fut = poses_in_frame(
             ego[a + 1 : last + 1, 0], ego[a + 1 : last + 1, 1], ego[a + 1 : last + 1, 2], ox, oy, oyaw
         )
-        vel, acc, yaw_rate = _status_with_fallbacks(rows[a], hist, dt)
+        vel, acc, yaw_rate = anchor_status(rows[a])
         window_speed = speed[first : last + 1].copy()
         if np.isnan(window_speed).any():  # fall back on pose differences where the source has no velocity
             moved = np.hypot(*np.diff(ego[first : last + 1, :2], axis=0).T) / dt
@@ -383,19 +362,6 @@ class AgentTracks:
         """(T, A) shapely polygons, None where the agent is absent."""
         polys = shapely.polygons(self.corners())
         return np.where(self.present, polys, None)
-
-
-def box_corners(
-    x: np.ndarray, y: np.ndarray, yaw: np.ndarray, length: np.ndarray, width: np.ndarray
-) -> np.ndarray:
-    """Oriented boxes (broadcasting) -> (..., 4, 2) corners front-left, rear-left, rear-right, front-right."""
-    c, s = np.cos(yaw), np.sin(yaw)
-    hl, hw = np.asarray(length) / 2.0, np.asarray(width) / 2.0
-    lon = np.stack([hl, -hl, -hl, hl], axis=-1)  # (..., 4)
-    lat = np.stack([hw, hw, -hw, -hw], axis=-1)
-    cx = np.asarray(x)[..., None] + c[..., None] * lon - s[..., None] * lat
-    cy = np.asarray(y)[..., None] + s[..., None] * lon + c[..., None] * lat
-    return np.stack([cx, cy], axis=-1)
 
 
 def agent_tracks(scene: Scene, horizon_s: float = 5.0, step_s: float = 0.1) -> AgentTracks:

@@ -14,8 +14,9 @@ import polars as pl
 
 from dawn_data.commands import UNKNOWN
 from dawn_data.dataset import Dataset
+from dawn_data.ego_status import status_vector
 from dawn_data.errors import DawnDataError
-from dawn_data.targets import future_trajectory, poses_in_frame
+from dawn_data.targets import future_trajectory
 
 _INDEX_NAME = re.compile(r"^windows-h(\d+)-f(\d+)-s(\d+)\.parquet$")
 
@@ -99,13 +100,7 @@ def window_targets(
             pose = part.select("ego_x", "ego_y", "ego_yaw").to_numpy()
             feats = part.select(ego_features).to_numpy().astype(np.float32)  # nulls become NaN
             cmds = part["driving_command"].fill_null(UNKNOWN).to_numpy().astype(np.int64)
-        ego[i, :e] = feats[anchor]
-        if history_poses:
-            past = np.arange(int(anchor) - history_poses, int(anchor))
-            have = past >= 0
-            rel = np.full((history_poses, 3), np.nan, dtype=np.float32)
-            rel[have] = poses_in_frame(*pose[past[have]].T, *pose[anchor])
-            ego[i, e:] = rel.reshape(-1)
+        ego[i] = status_vector(feats, pose, int(anchor), history_poses)
         command[i] = cmds[anchor]
         n_future = min(poses, len(pose) - 1 - int(anchor))
         if n_future > 0:
