@@ -1,4 +1,4 @@
-"""Shared geometry: quaternions, headings, ego-frame transforms, box footprints, causal derivatives.
+"""Shared geometry: quaternions, headings, ego-frame transforms, boxes, geodesy, causal derivatives.
 
 Conventions. Global frames are right-handed with z up; a heading (yaw) is counter-clockwise about z
 from the global x axis. The ego frame has x forward and y left. Quaternions carry their component
@@ -12,9 +12,12 @@ sample and earlier ones only, so that a value at time t never looks at a sample 
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 ArrayLike = float | list | tuple | np.ndarray
+WGS84_A, WGS84_E2 = 6378137.0, 6.69437999014e-3  # semi-major axis (m), first eccentricity squared
 
 
 # ---------------------------------------------------------------------------------------------
@@ -149,6 +152,16 @@ def matrix_yaw(R: ArrayLike) -> np.ndarray | float:
     return float(yaw) if np.ndim(yaw) == 0 else yaw
 
 
+def matrix_to_euler_zyx(R: ArrayLike) -> list[float]:
+    """[roll, pitch, yaw] of R = Rz(yaw) Ry(pitch) Rx(roll) (intrinsic z-y'-x'')."""
+    m = np.asarray(R, dtype=np.float64)
+    return [
+        math.atan2(m[2, 1], m[2, 2]),
+        math.asin(max(-1.0, min(1.0, -m[2, 0]))),
+        math.atan2(m[1, 0], m[0, 0]),
+    ]
+
+
 def transform_matrix(rotation: ArrayLike, translation: ArrayLike) -> np.ndarray:
     """(4, 4) homogeneous transform from a (3, 3) rotation and a (3,) translation."""
     m = np.eye(4)
@@ -215,6 +228,42 @@ def box_corners(
     cx = np.asarray(x, dtype=np.float64)[..., None] + c[..., None] * lon - s[..., None] * lat
     cy = np.asarray(y, dtype=np.float64)[..., None] + s[..., None] * lon + c[..., None] * lat
     return np.stack(np.broadcast_arrays(cx, cy), axis=-1)
+
+
+# ---------------------------------------------------------------------------------------------
+# Geodesy (WGS84)
+
+
+def geodetic_to_ecef(lat: float, lon: float, alt: float = 0.0) -> np.ndarray:
+    """(3,) Earth-centred Earth-fixed position (m) of geodetic latitude, longitude (rad), altitude (m)."""
+    n = WGS84_A / math.sqrt(1.0 - WGS84_E2 * math.sin(lat) ** 2)
+    return np.array(
+        [
+            (n + alt) * math.cos(lat) * math.cos(lon),
+            (n + alt) * math.cos(lat) * math.sin(lon),
+            (n * (1.0 - WGS84_E2) + alt) * math.sin(lat),
+        ]
+    )
+
+
+def ecef_to_geodetic(p: ArrayLike) -> tuple[float, float]:
+    """Geodetic latitude and longitude (rad) of an ECEF point, by fixed-point iteration."""
+    x, y, z = (float(v) for v in p)
+    lon, r = math.atan2(y, x), math.hypot(x, y)
+    if r < 1.0:
+        raise ValueError("ECEF point on the polar axis")
+    lat = math.atan2(z, r * (1.0 - WGS84_E2))
+    for _ in range(6):
+        # N + h = r / cos(lat), so r (1 - e2 N / (N + h)) = r - e2 N cos(lat)
+        n = WGS84_A / math.sqrt(1.0 - WGS84_E2 * math.sin(lat) ** 2)
+        lat = math.atan2(z, r - WGS84_E2 * n * math.cos(lat))
+    return lat, lon
+
+
+def ecef_from_ned(lat: float, lon: float) -> np.ndarray:
+    """(3, 3) rotation taking north-east-down vectors at geodetic (lat, lon) (rad) to ECEF."""
+    sl, cl, so, co = math.sin(lat), math.cos(lat), math.sin(lon), math.cos(lon)
+    return np.array([[-sl * co, -so, -cl * co], [-sl * so, co, -cl * so], [cl, 0.0, -sl]])
 
 
 # ---------------------------------------------------------------------------------------------

@@ -17,7 +17,7 @@ from dawn_data.drawing import (
     write_png,
 )
 from dawn_data.errors import DawnDataError
-from dawn_data.targets import poses_in_frame
+from dawn_data.geometry import poses_in_frame
 from dawn_data.video import VideoWriter
 
 

@@ -142,3 +142,25 @@ def test_causal_derivative_min_step_skips_near_coincident_samples_and_nan_ends_t
     assert out[3] == pytest.approx(2.0)
     with pytest.raises(ValueError):
         g.causal_derivative([0.0, 0.0], [1.0, 2.0])
+
+
+def test_euler_zyx_matches_scipy():
+    for r in ROTATIONS[:16]:
+        yaw, pitch, roll = r.as_euler("ZYX")
+        np.testing.assert_allclose(g.matrix_to_euler_zyx(r.as_matrix()), [roll, pitch, yaw], atol=1e-9)
+
+
+def test_geodesy_round_trips_and_matches_closed_forms():
+    # on the equator at longitude 0 the ECEF x axis carries the semi-major axis plus the altitude
+    np.testing.assert_allclose(g.geodetic_to_ecef(0.0, 0.0, 100.0), [g.WGS84_A + 100.0, 0.0, 0.0])
+    # a pole: z is the semi-minor axis b = a sqrt(1 - e2)
+    pole = g.geodetic_to_ecef(np.pi / 2, 0.0)
+    assert pole[2] == pytest.approx(g.WGS84_A * np.sqrt(1 - g.WGS84_E2)) and abs(pole[0]) < 1e-6
+    for lat, lon in [(0.62, 2.43), (-0.9, -1.2), (1.2, 0.1)]:
+        got = g.ecef_to_geodetic(g.geodetic_to_ecef(lat, lon, 40.0))
+        np.testing.assert_allclose(got, [lat, lon], atol=1e-11)
+        # NED at (lat, lon): down points along minus the ellipsoid normal, north towards the pole
+        ned = g.ecef_from_ned(lat, lon)
+        normal = np.array([np.cos(lat) * np.cos(lon), np.cos(lat) * np.sin(lon), np.sin(lat)])
+        np.testing.assert_allclose(ned[:, 2], -normal, atol=1e-12)
+        assert ned[2, 0] > 0 and np.allclose(ned.T @ ned, np.eye(3))

@@ -25,6 +25,7 @@ from mcap_ros2.decoder import DecoderFactory
 from dawn_data.convert import ConvertOptions, convert
 from dawn_data.dataset import Dataset
 from dawn_data.errors import DawnDataError, SkipLog
+from dawn_data.geometry import yaw_to_quaternion_xyzw
 from dawn_data.image import resize_cover, resized_intrinsics
 from dawn_data.records import Camera
 from dawn_data.sources.mcap import (
@@ -118,7 +119,7 @@ def _poses(
         (
             t,
             fmt.json_pose_in_frame(
-                t, frame, (x0 + speed * (t - T0_NS) * 1e-9, 2.0, 0.0), fmt.yaw_quaternion(0.0)
+                t, frame, (x0 + speed * (t - T0_NS) * 1e-9, 2.0, 0.0), yaw_to_quaternion_xyzw(0.0)
             ),
         )
         for t in t_ns
@@ -424,7 +425,7 @@ def test_the_pose_at_an_image_is_the_latest_before_it_dead_reckoned(tmp_path):
     t_pose = _ms(0, 100, 200)
     yaws = [3.0, -3.0, -2.9]  # +0.283 rad through +-pi, then +0.1
     poses = [
-        (t, fmt.json_pose_in_frame(t, "map", (10.0 * k, -4.0 * k, 0.5), fmt.yaw_quaternion(y)))
+        (t, fmt.json_pose_in_frame(t, "map", (10.0 * k, -4.0 * k, 0.5), yaw_to_quaternion_xyzw(y)))
         for k, (t, y) in enumerate(zip(t_pose, yaws))
     ]
     src = tmp_path / "src"

@@ -54,14 +54,13 @@ import av
 import numpy as np
 
 from dawn_data.errors import DawnDataError, SkipLog
-from dawn_data.geometry import rotate_from_ego
+from dawn_data.geometry import ecef_from_ned, ecef_to_geodetic, rotate_from_ego
 from dawn_data.kinematics import causal_rate
 from dawn_data.records import Camera, FrameRecord, LogRecord
 from dawn_data.sources.base import Source
 
 CAMERA = "CAM_FRONT"
 TIMESTAMP_SCALE_US = {"s": 1_000_000, "ms": 1_000, "us": 1, "ns": 0.001}
-WGS84_A, WGS84_E2 = 6378137.0, 6.69437999014e-3
 _DATE = re.compile(r"^(\d{4}-\d{2}-\d{2})--")
 _FRAME_KEY = re.compile(r"[0-9]+")
 
@@ -332,26 +331,6 @@ def integrate_path(
     return xy[:, 0], xy[:, 1], yaw
 
 
-def ecef_from_ned(lat: float, lon: float) -> np.ndarray:
-    """(3, 3) rotation taking north-east-down vectors at geodetic (lat, lon) (radians) to ECEF."""
-    sl, cl, so, co = math.sin(lat), math.cos(lat), math.sin(lon), math.cos(lon)
-    return np.array([[-sl * co, -so, -cl * co], [-sl * so, co, -cl * so], [cl, 0.0, -sl]])
-
-
-def ecef_to_latlon(p: np.ndarray) -> tuple[float, float]:
-    """Geodetic latitude and longitude (radians) of an ECEF point (WGS84)."""
-    x, y, z = (float(v) for v in p)
-    lon, r = math.atan2(y, x), math.hypot(x, y)
-    if r < 1.0:
-        raise ValueError("ECEF point on the polar axis")
-    lat = math.atan2(z, r * (1.0 - WGS84_E2))
-    for _ in range(6):
-        # N + h = r / cos(lat), so r (1 - e2 N / (N + h)) = r - e2 N cos(lat)
-        n = WGS84_A / math.sqrt(1.0 - WGS84_E2 * math.sin(lat) ** 2)
-        lat = math.atan2(z, r - WGS84_E2 * n * math.cos(lat))
-    return lat, lon
-
-
 def _forward_ned(rpy: np.ndarray) -> np.ndarray:
     """(N, 3) the device x axis in NED for [roll, pitch, yaw] (N, 3), R = Rz(yaw) Ry(pitch) Rx(roll)."""
     pitch, yaw = rpy[:, 1], rpy[:, 2]
@@ -360,13 +339,13 @@ def _forward_ned(rpy: np.ndarray) -> np.ndarray:
 
 def ecef_local_poses(ecef: np.ndarray, rpy_ned: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Positions (N, 3) east-north-up on the tangent plane of ecef[0], and headings (N,) in that plane."""
-    lat0, lon0 = ecef_to_latlon(ecef[0])
+    lat0, lon0 = ecef_to_geodetic(ecef[0])
     enu_from_ecef = ecef_from_ned(lat0, lon0).T[[1, 0, 2]] * np.array([[1.0], [1.0], [-1.0]])
     enu = (ecef - ecef[0]) @ enu_from_ecef.T
     fwd = _forward_ned(rpy_ned)
     yaw = np.empty(len(ecef))
     for k in range(len(ecef)):
-        h = enu_from_ecef @ (ecef_from_ned(*ecef_to_latlon(ecef[k])) @ fwd[k])
+        h = enu_from_ecef @ (ecef_from_ned(*ecef_to_geodetic(ecef[k])) @ fwd[k])
         yaw[k] = math.atan2(h[1], h[0])
     return enu, np.unwrap(yaw)
 

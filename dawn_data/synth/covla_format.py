@@ -38,7 +38,14 @@ from pathlib import Path
 import av
 import numpy as np
 
-from dawn_data.geometry import to_ego_frame
+from dawn_data.geometry import (
+    ecef_from_ned,
+    ecef_to_geodetic,
+    geodetic_to_ecef,
+    matrix_to_euler_zyx,
+    rotate_from_ego,
+    to_ego_frame,
+)
 from dawn_data.records import Camera
 from dawn_data.staging import atomic_path, staged_folder
 from dawn_data.synth import render
@@ -56,53 +63,12 @@ VIDEO_CRF = 28
 VIDEO_GOP = 20
 # Scenes sit around central Tokyo, a little apart from each other.
 TOKYO_LAT_DEG, TOKYO_LON_DEG, TOKYO_ALT_M = 35.6586, 139.7454, 40.0
-WGS84_A, WGS84_E2 = 6378137.0, 6.69437999014e-3
 
 CATEGORY_WORDS = {"vehicle.car": "car", "vehicle.truck": "truck", "vehicle.bus.rigid": "bus"}
 
 
 # ---------------------------------------------------------------------------------------------
 # Geodesy (WGS84)
-
-
-def geodetic_to_ecef(lat_deg: float, lon_deg: float, alt_m: float) -> np.ndarray:
-    lat, lon = math.radians(lat_deg), math.radians(lon_deg)
-    n = WGS84_A / math.sqrt(1.0 - WGS84_E2 * math.sin(lat) ** 2)
-    return np.array(
-        [
-            (n + alt_m) * math.cos(lat) * math.cos(lon),
-            (n + alt_m) * math.cos(lat) * math.sin(lon),
-            (n * (1.0 - WGS84_E2) + alt_m) * math.sin(lat),
-        ]
-    )
-
-
-def ecef_from_ned(lat: float, lon: float) -> np.ndarray:
-    """(3, 3) rotation taking north-east-down vectors at geodetic (lat, lon) (radians) to ECEF."""
-    sl, cl, so, co = math.sin(lat), math.cos(lat), math.sin(lon), math.cos(lon)
-    return np.array([[-sl * co, -so, -cl * co], [-sl * so, co, -cl * so], [cl, 0.0, -sl]])
-
-
-def ecef_to_latlon(p: np.ndarray) -> tuple[float, float]:
-    """Geodetic latitude and longitude (radians) of an ECEF point, by fixed-point iteration."""
-    x, y, z = (float(v) for v in p)
-    lon = math.atan2(y, x)
-    r = math.hypot(x, y)
-    lat = math.atan2(z, r * (1.0 - WGS84_E2))
-    for _ in range(6):
-        n = WGS84_A / math.sqrt(1.0 - WGS84_E2 * math.sin(lat) ** 2)
-        h = r / math.cos(lat) - n
-        lat = math.atan2(z, r * (1.0 - WGS84_E2 * n / (n + h)))
-    return lat, lon
-
-
-def euler_zyx(R: np.ndarray) -> list[float]:
-    """[roll, pitch, yaw] of R = Rz(yaw) Ry(pitch) Rx(roll)."""
-    return [
-        math.atan2(R[2, 1], R[2, 2]),
-        math.asin(max(-1.0, min(1.0, -R[2, 0]))),
-        math.atan2(R[1, 0], R[0, 0]),
-    ]
 
 
 def scene_anchor(index: int) -> tuple[float, float, float]:
@@ -178,7 +144,7 @@ class _Ego:
         self.a_long = self.ax + self.wz * self.vy
         self.steer_deg = self._steering_wheel_deg()
         lat, lon, alt = anchor
-        self.anchor_ecef = geodetic_to_ecef(lat, lon, alt)
+        self.anchor_ecef = geodetic_to_ecef(math.radians(lat), math.radians(lon), alt)
         # ENU at the anchor -> ECEF, as the transpose of ECEF -> ENU
         ned = ecef_from_ned(math.radians(lat), math.radians(lon))
         self.ecef_from_enu = np.stack([ned[:, 1], ned[:, 0], -ned[:, 2]], axis=1)
@@ -208,13 +174,13 @@ class _Ego:
         c, s = math.cos(psi), math.sin(psi)
         enu = np.array([self.x[k] - self.x[0], self.y[k] - self.y[0], 0.0])
         pos = self.anchor_ecef + self.ecef_from_enu @ enu
-        lat, lon = ecef_to_latlon(pos)
+        lat, lon = ecef_to_geodetic(pos)
         ecef_ned = ecef_from_ned(lat, lon)
         # device axes (x forward, y right, z down) in ENU, then in ECEF and in the local NED
         enu_device = np.array([[c, s, 0.0], [s, -c, 0.0], [0.0, 0.0, -1.0]])
         ecef_device = self.ecef_from_enu @ enu_device
         ned_device = ecef_ned.T @ ecef_device
-        g_vel = np.array([c * u - s * v, s * u + c * v, 0.0])  # ENU velocity
+        g_vel = np.array([*rotate_from_ego(u, v, psi), 0.0])  # ENU velocity
         brake = min(1.0, max(0.0, -a_long / 6.0)) if a_long < -0.3 else 0.0
         gas = min(1.0, max(0.0, a_long / 2.5)) if a_long > 0.05 else 0.0
         calib_acc = [_r(self.ax[k]), _r(-self.ay[k]), 0.0]
@@ -232,9 +198,9 @@ class _Ego:
             "gearShifter": "drive",
             "leftBlinker": False,
             "rightBlinker": False,
-            "orientations_calib": [_r(a, 9) for a in euler_zyx(ned_device)],
-            "orientations_ecef": [_r(a, 9) for a in euler_zyx(ecef_device)],
-            "orientations_ned": [_r(a, 9) for a in euler_zyx(ned_device)],
+            "orientations_calib": [_r(a, 9) for a in matrix_to_euler_zyx(ned_device)],
+            "orientations_ecef": [_r(a, 9) for a in matrix_to_euler_zyx(ecef_device)],
+            "orientations_ned": [_r(a, 9) for a in matrix_to_euler_zyx(ned_device)],
             "positions_ecef": [_r(p, 4) for p in pos],
             "velocities_calib": [_r(u), _r(-v), 0.0],
             "velocities_ecef": [_r(c_) for c_ in self.ecef_from_enu @ g_vel],

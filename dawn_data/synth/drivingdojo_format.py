@@ -37,6 +37,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from dawn_data.geometry import rotate_from_ego, rotate_to_ego
 from dawn_data.records import Camera
 from dawn_data.staging import staged_folder
 from dawn_data.synth import render
@@ -83,7 +84,7 @@ def rear_axle_path(sim: SynthLog) -> tuple[np.ndarray, np.ndarray]:
     a physically consistent drive.
     """
     yaw = np.unwrap(sim.ego[:, 3])
-    rear = sim.ego[:, :2] - EGO_REAR_AXLE * np.stack([np.cos(yaw), np.sin(yaw)], -1)
+    rear = sim.ego[:, :2] - np.stack(rotate_from_ego(EGO_REAR_AXLE, 0.0, yaw), -1)
     dt = 1.0 / (sim.hz * max(1, math.ceil(SUBSTEPS_HZ / sim.hz)))  # the world's integration step
     return rear, yaw - sim.ego[:, 8] * dt / 2
 
@@ -94,13 +95,11 @@ def camera_translations(rear: np.ndarray, heading: np.ndarray, extrinsic: np.nda
     rear (N, 2) and heading (N,) are the vehicle poses in the global frame; extrinsic (4, 4) maps
     camera to vehicle coordinates.
     """
-    c, s = np.cos(heading), np.sin(heading)
     lever = extrinsic[:3, 3]
-    cam = rear + np.stack([c * lever[0] - s * lever[1], s * lever[0] + c * lever[1]], -1)  # (N, 2) global
+    cam = rear + np.stack(rotate_from_ego(lever[0], lever[1], heading), -1)  # (N, 2) global
     d = np.diff(cam, axis=0)
-    in_vehicle = np.stack(
-        [c[:-1] * d[:, 0] + s[:-1] * d[:, 1], -s[:-1] * d[:, 0] + c[:-1] * d[:, 1], np.zeros(len(d))], -1
-    )  # (N - 1, 3) vehicle frame k
+    in_vehicle = np.stack([*rotate_to_ego(d[:, 0], d[:, 1], heading[:-1]), np.zeros(len(d))], -1)
+    # (N - 1, 3) vehicle frame k
     return in_vehicle @ extrinsic[:3, :3]  # rows: R^T v, camera frame k
 
 

@@ -25,7 +25,6 @@ from __future__ import annotations
 
 import base64
 import json
-import math
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -37,6 +36,7 @@ from mcap.writer import Writer as McapWriter
 from mcap_ros2.writer import Writer as Ros2Writer
 
 from dawn_data import __version__
+from dawn_data.geometry import matrix_to_quaternion_xyzw, yaw_to_quaternion_xyzw
 from dawn_data.records import Camera
 from dawn_data.staging import staged_folder
 from dawn_data.synth import render
@@ -244,33 +244,6 @@ ROS2_DEFINITIONS: dict[str, str] = {
 # Message builders: plain dicts, JSON-dumped for the json flavour, CDR-encoded for ros2
 
 
-def yaw_quaternion(yaw: float) -> tuple[float, float, float, float]:
-    """(x, y, z, w) of a rotation by `yaw` about z."""
-    return 0.0, 0.0, math.sin(yaw / 2), math.cos(yaw / 2)
-
-
-def matrix_quaternion(r: np.ndarray) -> tuple[float, float, float, float]:
-    """(x, y, z, w), w >= 0, of a (3, 3) rotation matrix (Shepperd: divide by the largest term)."""
-    r = np.asarray(r, dtype=np.float64)
-    tr = float(np.trace(r))
-    cands = [tr, r[0, 0], r[1, 1], r[2, 2]]
-    k = int(np.argmax(cands))
-    if k == 0:
-        s = 2.0 * math.sqrt(1.0 + tr)
-        q = ((r[2, 1] - r[1, 2]) / s, (r[0, 2] - r[2, 0]) / s, (r[1, 0] - r[0, 1]) / s, s / 4)
-    elif k == 1:
-        s = 2.0 * math.sqrt(1.0 + r[0, 0] - r[1, 1] - r[2, 2])
-        q = (s / 4, (r[0, 1] + r[1, 0]) / s, (r[0, 2] + r[2, 0]) / s, (r[2, 1] - r[1, 2]) / s)
-    elif k == 2:
-        s = 2.0 * math.sqrt(1.0 + r[1, 1] - r[0, 0] - r[2, 2])
-        q = ((r[0, 1] + r[1, 0]) / s, s / 4, (r[1, 2] + r[2, 1]) / s, (r[0, 2] - r[2, 0]) / s)
-    else:
-        s = 2.0 * math.sqrt(1.0 + r[2, 2] - r[0, 0] - r[1, 1])
-        q = ((r[0, 2] + r[2, 0]) / s, (r[1, 2] + r[2, 1]) / s, s / 4, (r[1, 0] - r[0, 1]) / s)
-    x, y, z, w = (float(v) for v in q)
-    return (x, y, z, w) if w >= 0 else (-x, -y, -z, -w)
-
-
 def _xyz(v) -> dict[str, float]:
     return {"x": float(v[0]), "y": float(v[1]), "z": float(v[2])}
 
@@ -414,7 +387,8 @@ def _messages(log: SynthLog, cam: Camera, rng: np.random.Generator) -> list[tupl
     t_ns = log.t_us.astype(np.int64) * 1000
     out: list[tuple] = []
     s2e = np.asarray(cam.sensor2ego, dtype=np.float64)
-    out.append((int(t_ns[0]), 0, "tf_static", int(t_ns[0]), (s2e[:3, 3], matrix_quaternion(s2e[:3, :3]))))
+    mount = (s2e[:3, 3], matrix_to_quaternion_xyzw(s2e[:3, :3]))
+    out.append((int(t_ns[0]), 0, "tf_static", int(t_ns[0]), mount))
     for i in range(POSE_START, log.n, POSE_EVERY):
         latency = int(rng.integers(1_000_000, 3_000_000))
         out.append((int(t_ns[i]) + latency, 1, "pose", int(t_ns[i]), i))
@@ -452,7 +426,7 @@ def _payload(log: SynthLog, flavour: str, cam: Camera, kind: str, stamp: int, ar
         # the format string compressed_image_transport writes for a JPEG of a colour image
         return ros_compressed_image(stamp, CAMERA_FRAME, data, "rgb8; jpeg compressed bgr8")
     x, y, z, yaw, vx, vy, _, _, yaw_rate = (float(v) for v in log.ego[arg])
-    q = yaw_quaternion(yaw)
+    q = yaw_to_quaternion_xyzw(yaw)
     if flavour == "json":
         return json_pose_in_frame(stamp, MAP_FRAME, (x, y, z), q)
     return ros_odometry(stamp, MAP_FRAME, BASE_FRAME, (x, y, z), q, (vx, vy, 0.0), (0.0, 0.0, yaw_rate))

@@ -18,7 +18,6 @@ Everything is a function of (seed, log index): the same seed gives byte-identica
 from __future__ import annotations
 
 import hashlib
-import math
 import pickle
 import sqlite3
 import struct
@@ -30,6 +29,7 @@ import numpy as np
 import shapely
 
 from dawn_data.commands import commands_from_path
+from dawn_data.geometry import quaternion_wxyz_to_matrix, transform_matrix, yaw_matrix, yaw_to_quaternion_wxyz
 from dawn_data.records import Agent, Camera
 from dawn_data.staging import staged_folder
 from dawn_data.synth import render
@@ -115,37 +115,11 @@ def nuplan_category(category: str) -> str:
 
 
 # ---------------------------------------------------------------------------------------------
-# Geometry helpers
-
-
-def yaw_quaternion(yaw: float) -> np.ndarray:
-    """(4,) wxyz quaternion of a rotation by `yaw` about z."""
-    return np.array([math.cos(yaw / 2.0), 0.0, 0.0, math.sin(yaw / 2.0)])
-
-
-def rot_z(yaw: float) -> np.ndarray:
-    c, s = math.cos(yaw), math.sin(yaw)
-    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
-
-
-def transform(R: np.ndarray, t: np.ndarray) -> np.ndarray:
-    """(4, 4) homogeneous transform from a (3, 3) rotation and a (3,) translation."""
-    T = np.eye(4)
-    T[:3, :3] = R
-    T[:3, 3] = t
-    return T
+# Sensor mounting
 
 
 def lidar2ego() -> np.ndarray:
-    w, x, y, z = LIDAR_ROTATION
-    R = np.array(
-        [
-            [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
-            [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
-            [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
-        ]
-    )
-    return transform(R, LIDAR_TRANSLATION)
+    return transform_matrix(quaternion_wxyz_to_matrix(LIDAR_ROTATION), LIDAR_TRANSLATION)
 
 
 def camera_rig() -> dict[str, Camera]:
@@ -206,8 +180,8 @@ def frame_dicts(
     out = []
     for k, i in enumerate(steps):
         x, y, z, yaw, vx, vy, ax, ay, yaw_rate = (float(v) for v in ego[k])
-        q = yaw_quaternion(yaw)
-        E2G = transform(rot_z(yaw), np.array([x, y, z]))
+        q = yaw_to_quaternion_wxyz(yaw)
+        E2G = transform_matrix(yaw_matrix(yaw), [x, y, z])
         one_hot = np.zeros(4, dtype=np.int64)
         one_hot[int(command[k])] = 1
         cams = {}
