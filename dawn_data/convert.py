@@ -21,6 +21,7 @@ import pyarrow as pa
 
 from dawn_data import __version__
 from dawn_data.errors import DawnDataError, SkipLog
+from dawn_data.geometry import wrap_angle
 from dawn_data.image import resize_cover, resized_intrinsics
 from dawn_data.records import FrameRecord, LogRecord
 from dawn_data.resample import Resampled, resample_indices
@@ -85,6 +86,8 @@ def select_shard(logs: list[str], shard: tuple[int, int] | None) -> list[str]:
 
 
 def frame_rows(log_id: str, frames: list[FrameRecord]) -> pa.Table:
+    """The frames-table rows of one log's selected frames (schemas/frames.json)."""
+
     def agents(f: FrameRecord):
         if f.agents is None:
             return None
@@ -112,7 +115,7 @@ def frame_rows(log_id: str, frames: list[FrameRecord]) -> pa.Table:
         "ego_x": [f.ego_x for f in frames],
         "ego_y": [f.ego_y for f in frames],
         "ego_z": [f.ego_z for f in frames],
-        "ego_yaw": [float(np.arctan2(np.sin(f.ego_yaw), np.cos(f.ego_yaw))) for f in frames],
+        "ego_yaw": [wrap_angle(f.ego_yaw) for f in frames],
         "ego_vx": [f.ego_vx for f in frames],
         "ego_vy": [f.ego_vy for f in frames],
         "ego_ax": [f.ego_ax for f in frames],

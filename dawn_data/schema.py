@@ -68,6 +68,25 @@ def arrow_schema(name: str) -> pa.Schema:
     return pa.schema([_arrow_field(f) for f in doc["fields"]], metadata={"schema": name, "version": "1"})
 
 
+def provenance(source: str) -> dict[str, list[str]]:
+    """Column -> provenance kinds (measured, causal, future, identifier, absent) of the frames table
+    for `source`, as schemas/frames.json states them; empty for a source the schema does not list."""
+    out = {}
+    for f in schema_document("frames")["fields"]:
+        kinds = f.get("provenance", {}).get(source)
+        if kinds is not None:
+            out[f["name"]] = list(kinds)
+    return out
+
+
+def command_convention(source: str) -> str | None:
+    """How `source`'s driving command is obtained (schemas/frames.json), None if not stated."""
+    for f in schema_document("frames")["fields"]:
+        if f["name"] == "driving_command":
+            return f.get("convention", {}).get(source)
+    return None
+
+
 def field_names(name: str) -> list[str]:
     return [f["name"] for f in schema_document(name)["fields"]]
 

@@ -23,7 +23,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from dawn_data import __version__
-from dawn_data.schema import SCHEMA_VERSION, arrow_schema
+from dawn_data.schema import SCHEMA_VERSION, arrow_schema, command_convention, provenance
 from dawn_data.staging import atomic_path, write_text_atomic
 
 FRAMES_PER_FILE = 200_000
@@ -162,6 +162,9 @@ class DatasetWriter:
             "splits": splits,
             "frames_files": frames_files,
             "created_utc": datetime.now(timezone.utc).replace(microsecond=0).isoformat(),
+            # what every column of each source may look at, and the driving command's convention
+            "provenance": {s: provenance(s) for s in info.get("sources", [])},
+            "driving_command_convention": {s: command_convention(s) for s in info.get("sources", [])},
             **info,
         }
         write_json_atomic(full_info, self.staging / "meta" / "info.json")

@@ -18,8 +18,8 @@ import numpy as np
 import pytest
 
 from dawn_data.convert import ConvertOptions, frame_rows, select_frames
-from dawn_data.schema import field_names, schema_document
-from dawn_data.sources import get_source
+from dawn_data.schema import command_convention, field_names, provenance, schema_document
+from dawn_data.sources import SOURCES, get_source
 from dawn_data.synth import get_writer
 from tests import source_cuts
 
@@ -29,13 +29,18 @@ OPTIONS = ConvertOptions()
 
 def future_columns(source: str) -> set[str]:
     """Columns the frames schema marks as derived from the recorded future for `source`."""
-    out = set()
-    for f in schema_document("frames")["fields"]:
-        prov = f.get("provenance", {})
-        kinds = prov.get(source, prov.get("*", [])) if isinstance(prov, dict) else []
-        if "future" in ([kinds] if isinstance(kinds, str) else kinds):
-            out.add(f["name"])
-    return out
+    return {column for column, kinds in provenance(source).items() if "future" in kinds}
+
+
+@pytest.mark.parametrize("source", sorted(SOURCES))
+def test_the_schema_states_every_columns_provenance_for_every_source(source):
+    kinds = set(schema_document("frames")["provenance"]["kinds"])
+    prov = provenance(source)
+    assert list(prov) == field_names("frames")
+    assert all(v and set(v) <= kinds for v in prov.values()), prov
+    # the community convention is the only look-ahead: nuScenes' command, nothing else anywhere
+    assert future_columns(source) == ({"driving_command"} if source == "nuscenes" else set())
+    assert command_convention(source)
 
 
 def convert_rows(source: str, root: Path, log: str, options: dict) -> list[dict]:

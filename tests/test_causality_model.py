@@ -145,3 +145,14 @@ def test_navsim_agent_builds_the_ego_status_training_builds(dataset):
         vector = status.vector(list(EGO_STATUS_COLUMNS), HISTORY_POSES)
         np.testing.assert_allclose(vector, targets.ego_status[i], rtol=1e-6, atol=1e-6)
         assert status.command == targets.command[i]
+
+
+def test_info_json_marks_each_columns_provenance_and_the_command_convention(dataset):
+    from dawn_data.schema import command_convention, provenance
+    from dawn_data.validate import validate
+
+    info = Dataset(dataset).info
+    assert info["provenance"] == {"navsim": provenance("navsim")}
+    assert info["provenance"]["navsim"]["driving_command"] == ["measured"]
+    assert info["driving_command_convention"] == {"navsim": command_convention("navsim")}
+    assert validate(dataset) == []

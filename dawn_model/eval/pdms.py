@@ -65,7 +65,7 @@ from numpy.lib.stride_tricks import sliding_window_view
 from shapely.geometry import LineString
 
 from dawn_data.errors import DawnDataError
-from dawn_data.geometry import box_corners, rotate_to_ego
+from dawn_data.geometry import box_corners, from_ego_frame, rotate_to_ego
 from dawn_model.eval.reference_planner import IDMConfig, hermite_path, idm_proposals
 from dawn_model.eval.scenes import AgentTracks, Scene, agent_tracks
 
@@ -187,8 +187,7 @@ def ego_states(
 def footprint_coords(states: np.ndarray, vehicle: VehicleParameters) -> np.ndarray:
     """(K, T, 7) states -> (K, T, 5, 2): corners FL, RL, RR, FR and the centre."""
     yaw = states[..., S_YAW]
-    cx = states[..., S_X] + vehicle.rear_axle_to_center * np.cos(yaw)
-    cy = states[..., S_Y] + vehicle.rear_axle_to_center * np.sin(yaw)
+    cx, cy = from_ego_frame(vehicle.rear_axle_to_center, 0.0, states[..., S_X], states[..., S_Y], yaw)
     corners = box_corners(cx, cy, yaw, vehicle.length, vehicle.width)
     return np.concatenate([corners, np.stack([cx, cy], axis=-1)[..., None, :]], axis=-2)
 
