@@ -3,7 +3,9 @@
 A source turns its own on-disk format into these; everything downstream (resampling, resizing,
 video encoding, Parquet) only ever sees these types. Units and frames follow schemas/frames.json:
 global poses in metres / radians (yaw counter-clockwise from the global x axis), ego-frame
-dynamics with x forward, y left. Fields a source lacks are None, never invented.
+dynamics with x forward, y left. Fields a source lacks are None, never invented, and every value of
+a frame is what was known at its timestamp: measured then, or derived from earlier samples only
+(the provenance each source states in schemas/frames.json).
 """
 
 from __future__ import annotations
