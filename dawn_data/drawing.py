@@ -12,7 +12,8 @@ import cv2
 import numpy as np
 
 from dawn_data.dataset import Dataset
-from dawn_data.targets import poses_in_frame
+from dawn_data.geometry import box_corners, poses_in_frame
+from dawn_data.staging import atomic_path
 
 EGO_LENGTH, EGO_WIDTH = 4.084, 1.85
 GROUND_TRUTH = (40, 220, 40)
@@ -30,13 +31,6 @@ def project_ground(points_ego: np.ndarray, K: np.ndarray, sensor2ego: np.ndarray
     uvw = (K @ cam[front].T).T
     px[front] = uvw[:, :2] / uvw[:, 2:3]
     return px
-
-
-def box_corners(x: float, y: float, yaw: float, length: float, width: float) -> np.ndarray:
-    """(4, 2) corners of a box footprint."""
-    c, s = np.cos(yaw), np.sin(yaw)
-    local = np.array([[1, 1], [1, -1], [-1, -1], [-1, 1]]) * [length / 2, width / 2]
-    return local @ np.array([[c, s], [-s, c]]) + [x, y]
 
 
 def draw_path_on_image(
@@ -132,13 +126,9 @@ def label(image: np.ndarray, text: str) -> None:
 
 def write_png(path, image: np.ndarray) -> None:
     """RGB image -> PNG, written to a temporary sibling and renamed."""
-    from pathlib import Path
-
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp.png")
-    cv2.imwrite(str(tmp), cv2.cvtColor(image, cv2.COLOR_RGB2BGR))
-    tmp.replace(path)
+    with atomic_path(path, keep_suffix=True) as tmp:
+        if not cv2.imwrite(str(tmp), cv2.cvtColor(image, cv2.COLOR_RGB2BGR)):
+            raise OSError(f"{path}: PNG could not be written")
 
 
 def contact_sheet(tiles: list[np.ndarray], columns: int = 2) -> np.ndarray:

@@ -19,6 +19,7 @@ import av
 import numpy as np
 
 from dawn_data.errors import DawnDataError
+from dawn_data.staging import temporary_sibling
 
 DEFAULT_CODEC = "libx264"
 DEFAULT_GOP = 8
@@ -42,7 +43,7 @@ class VideoWriter:
         if width % 2 or height % 2:
             raise ValueError(f"video size must be even for yuv420p, got {width}x{height}")
         self.path = Path(path)
-        self.tmp = self.path.with_name(f".{self.path.name}.tmp")
+        self.tmp = temporary_sibling(self.path)
         self.tmp.parent.mkdir(parents=True, exist_ok=True)
         self.width, self.height = width, height
         self._container = av.open(str(self.tmp), mode="w", format="mp4")
@@ -52,11 +53,15 @@ class VideoWriter:
         stream.pix_fmt = "yuv420p"
         stream.time_base = 1 / rate
         # Single-threaded and fixed options so the same frames always give the same bytes (resume
-        # must reproduce files exactly); no B-frames so that pts order = decode order.
+        # must reproduce files exactly); no B-frames so that pts order = decode order. No look-ahead
+        # (rate control, macroblock tree, scene cuts): frame k is then encoded from frames 0..k
+        # only, so the pixels a model reads up to an anchor do not depend on the frames after it.
         stream.thread_count = 1
         stream.options = {"crf": str(crf), "g": str(gop), "bf": "0", "threads": "1"}
         if codec == "libx264":
-            stream.options["x264-params"] = "sliced-threads=0:lookahead-threads=1"
+            stream.options["x264-params"] = (
+                "sliced-threads=0:lookahead-threads=1:rc-lookahead=0:mbtree=0:scenecut=0:sync-lookahead=0"
+            )
         self._stream = stream
         self._count = 0
         # Strip encoder/creation-time metadata that would make bytes differ between runs.
