@@ -84,7 +84,7 @@ def select_shard(logs: list[str], shard: tuple[int, int] | None) -> list[str]:
     return [log for k, log in enumerate(sorted(logs)) if k % n == i]
 
 
-def _frame_rows(log_id: str, frames: list[FrameRecord]) -> pa.Table:
+def _frame_rows(log_id: str, split: str, frames: list[FrameRecord]) -> pa.Table:
     def agents(f: FrameRecord):
         if f.agents is None:
             return None
@@ -107,6 +107,7 @@ def _frame_rows(log_id: str, frames: list[FrameRecord]) -> pa.Table:
 
     columns = {
         "log_id": [log_id] * len(frames),
+        "split": [split] * len(frames),
         "frame_index": list(range(len(frames))),
         "timestamp_us": [f.timestamp_us for f in frames],
         "ego_x": [f.ego_x for f in frames],
@@ -177,7 +178,7 @@ def convert_log(
             map_table.sort_by([("layer", "ascending"), ("element_index", "ascending")]), parts.map
         )
 
-    write_table_atomic(_frame_rows(log_id, frames), parts.frames)
+    write_table_atomic(_frame_rows(log_id, split, frames), parts.frames)
     log_row = {
         "log_id": [log_id],
         "source": [record.source],

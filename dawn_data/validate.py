@@ -11,6 +11,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 import shapely
 
+from dawn_data.card import card_problems
 from dawn_data.schema import SCHEMA_VERSION, arrow_schema, field_names
 from dawn_data.video import VideoReader
 from dawn_data.windows import windows_for_log
@@ -100,6 +101,7 @@ def validate(root: str | Path, check_videos: bool = True) -> list[str]:
     if unknown:
         problems.append(f"{root / 'data'}: frames of logs not in logs.parquet: {unknown[:5]}")
     t_all = frames.column("timestamp_us").to_numpy()
+    split_all = frames.column("split").to_numpy(zero_copy_only=False)
     starts = {}
     uniq, first_pos, counts = np.unique(log_ids, return_index=True, return_counts=True)
     for lid, pos, cnt in zip(uniq, first_pos, counts):
@@ -115,6 +117,9 @@ def validate(root: str | Path, check_videos: bool = True) -> list[str]:
         fi = frame_index[pos : pos + cnt]
         if cnt and not np.array_equal(fi, np.arange(cnt)):
             problems.append(f"log {lid}: frame_index is not 0..{cnt - 1} without holes")
+        wrong_split = sorted(set(split_all[pos : pos + cnt]) - {row["split"]})
+        if wrong_split:
+            problems.append(f"log {lid}: frames say split {wrong_split}, logs.parquet says {row['split']!r}")
         if cnt > 1 and np.any(np.diff(t_all[pos : pos + cnt]) <= 0):
             problems.append(f"log {lid}: timestamps are not strictly increasing")
         if row["camera"] not in info["cameras"]:
@@ -186,6 +191,7 @@ def validate(root: str | Path, check_videos: bool = True) -> list[str]:
             problems.append(
                 f"{path}: {extra} windows that should not exist, {lacking} missing (re-run dawn-data index)"
             )
+    problems.extend(card_problems(root))
     leftovers = [p for p in root.rglob(".*.tmp")]
     if leftovers:
         problems.append(f"{leftovers[0]}: temporary file left behind ({len(leftovers)} in all)")

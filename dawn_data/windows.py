@@ -11,6 +11,7 @@ from pathlib import Path
 import numpy as np
 import pyarrow as pa
 
+from dawn_data.card import write_dataset_card
 from dawn_data.dataset import Dataset, windows_filename
 from dawn_data.schema import arrow_schema
 from dawn_data.writer import write_table_atomic
@@ -56,4 +57,5 @@ def build_index(dataset: Dataset, history: int = 4, future: int = 12, stride: in
             rows["split"].append(splits[log_id])
     path = dataset.root / "index" / windows_filename(history, future, stride)
     write_table_atomic(pa.table(rows, schema=arrow_schema("windows")), path)
+    write_dataset_card(dataset.root)  # the card lists every window index
     return path

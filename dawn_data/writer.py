@@ -23,6 +23,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from dawn_data import __version__
+from dawn_data.card import write_dataset_card
 from dawn_data.schema import SCHEMA_VERSION, arrow_schema
 
 FRAMES_PER_FILE = 200_000
@@ -171,6 +172,7 @@ class DatasetWriter:
             **info,
         }
         write_json_atomic(full_info, self.staging / "meta" / "info.json")
+        write_dataset_card(self.staging)
         shutil.rmtree(self.staging / "parts")
         if self.out.exists():
             old = self.out.with_name(f".{self.out.name}.old")
