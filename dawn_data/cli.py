@@ -1,4 +1,4 @@
-"""`dawn-data` command line: synth, convert, index, validate, info, preview."""
+"""`dawn-data` command line: synth, convert, index, validate, info, preview, export."""
 
 from __future__ import annotations
 
@@ -230,6 +230,59 @@ def preview(
 
     write_preview(dataset, log, out, frames=frames, future=future)
     typer.echo(f"wrote {out}")
+
+
+export_app = typer.Typer(
+    help="Write a unified dataset in another tool's format.", no_args_is_help=True, add_completion=False
+)
+app.add_typer(export_app, name="export")
+
+
+@export_app.command("lerobot")
+@bad_input_exits_1
+def export_lerobot(
+    dataset: Path = typer.Argument(..., help="Unified dataset folder."),
+    out: Path = typer.Option(..., "--out", help="Folder of the LeRobot dataset to write (must not exist)."),
+    tasks: str = typer.Option(
+        "auto", "--tasks", help="auto: a frame's caption where it has one, else its driving command; command."
+    ),
+    data_file_mb: int = typer.Option(
+        100, "--data-file-mb", min=1, help="Start a new data file past this size."
+    ),
+    video_file_mb: int = typer.Option(
+        200, "--video-file-mb", min=1, help="Start a new video file past this size."
+    ),
+    chunks_size: int = typer.Option(1000, "--chunks-size", min=1, help="Files per chunk-NNN folder."),
+    overwrite: bool = typer.Option(False, "--overwrite", help="Replace an existing folder at --out."),
+) -> None:
+    """LeRobot dataset v3.0: one episode per log, videos joined without re-encoding."""
+    from tqdm import tqdm
+
+    from dawn_data.export.lerobot import TASK_SOURCES, ExportOptions
+    from dawn_data.export.lerobot import export_lerobot as run_export
+
+    if tasks not in TASK_SOURCES:
+        raise typer.BadParameter(f"--tasks must be one of {', '.join(TASK_SOURCES)}")
+    bars: dict[str, tqdm] = {}
+
+    def progress(stage: str, done: int, total: int) -> None:
+        bar = bars.get(stage)
+        if bar is None:
+            bar = bars[stage] = tqdm(desc=f"export {stage}", total=total, unit="log", file=sys.stderr)
+        bar.update(done - bar.n)
+
+    options = ExportOptions(
+        tasks=tasks, chunks_size=chunks_size, data_file_mb=data_file_mb, video_file_mb=video_file_mb
+    )
+    try:
+        summary = run_export(dataset, out, options, overwrite=overwrite, progress=progress)
+    finally:
+        for bar in bars.values():
+            bar.close()
+    typer.echo(
+        f"wrote {summary.episodes} episodes, {summary.frames} frames, {summary.tasks} tasks "
+        f"({summary.data_files} data files, {summary.video_files} video files) to {summary.out}"
+    )
 
 
 def _register_cache() -> None:

@@ -1,0 +1,1 @@
+"""Writing a unified dataset in the formats other tools read (`dawn-data export FORMAT`)."""
