@@ -221,15 +221,29 @@ def info(dataset: Path = typer.Argument(..., help="Unified dataset folder.")) ->
 def preview(
     dataset: Path = typer.Argument(..., help="Unified dataset folder."),
     log: str = typer.Option(..., "--log", help="Log id to preview."),
-    out: Path = typer.Option(..., "--out", help="Output FILE.png (contact sheet) or FILE.mp4 (every frame)."),
+    out: Optional[Path] = typer.Option(
+        None, "--out", help="Output FILE.png (contact sheet) or FILE.mp4 (every frame)."
+    ),
+    rrd: Optional[Path] = typer.Option(
+        None,
+        "--rrd",
+        help="Also (or instead) write FILE.rrd, a Rerun recording of the log over time: camera video, "
+        "ego path, agent boxes, map polygons (needs rerun-sdk).",
+    ),
     frames: int = typer.Option(8, "--frames", min=1, help="Frames on the contact sheet."),
     future: int = typer.Option(8, "--future", min=1, help="Future poses drawn (0.5 s apart at 2 Hz)."),
 ) -> None:
-    """Front view with the future trajectory drawn on it, plus a BEV inset."""
-    from dawn_data.preview import write_preview
+    """Front view with the future trajectory drawn on it, plus a BEV inset; or a Rerun recording."""
+    from dawn_data.preview import write_preview, write_rrd
 
-    write_preview(dataset, log, out, frames=frames, future=future)
-    typer.echo(f"wrote {out}")
+    if out is None and rrd is None:
+        raise typer.BadParameter("give --out FILE.png|FILE.mp4, --rrd FILE.rrd, or both")
+    if out is not None:
+        write_preview(dataset, log, out, frames=frames, future=future)
+        typer.echo(f"wrote {out}")
+    if rrd is not None:
+        write_rrd(dataset, log, rrd, future=future)
+        typer.echo(f"wrote {rrd}")
 
 
 export_app = typer.Typer(

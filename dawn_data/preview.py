@@ -1,4 +1,5 @@
-"""`dawn-data preview`: front view with the future trajectory projected on it, plus a BEV inset."""
+"""`dawn-data preview`: front view with the future trajectory projected on it, plus a BEV inset; or a
+Rerun recording of the whole log."""
 
 from __future__ import annotations
 
@@ -8,6 +9,8 @@ import numpy as np
 
 from dawn_data.dataset import Dataset
 from dawn_data.drawing import (
+    EGO_LENGTH,
+    EGO_WIDTH,
     GROUND_TRUTH,
     anchor_scene,
     bev_panel,
@@ -60,4 +63,95 @@ def write_preview(root: str | Path, log_id: str, out: str | Path, frames: int = 
     images = ds.read_video(log_id, picks)
     tiles = [annotate_frame(ds, log_id, rows, image, k, future, drivable) for k, image in zip(picks, images)]
     write_png(out, contact_sheet(tiles, 2))
+    return out
+
+
+def write_rrd(root: str | Path, log_id: str, out: str | Path, future: int = 8) -> Path:
+    """A Rerun recording of one log over time: camera video (with its pinhole, so paths and boxes are
+    drawn into it), ego pose and path, the recorded future path ahead, agent boxes, map polygons,
+    speed and captions.
+
+    Entities: world/map/LAYER (static outlines), world/ego_path (static), world/ego (pose per frame)
+    with world/ego/box, world/ego/future and world/ego/camera (video frame per frame), world/agents,
+    ego/speed, caption. Timelines: `frame` (frame index) and `time` (seconds since the first frame).
+    Positions are relative to the log's first ego position, kept as the recording's `origin`.
+    """
+    from dawn_data import rrd
+
+    rr = rrd.require_rerun()
+    ds = Dataset(root)
+    if log_id not in ds.log_ids:
+        raise DawnDataError(ds.root / "meta" / "logs.parquet", f"no log {log_id!r} in the dataset")
+    rows = ds.frames(log_id=log_id).sort("frame_index").to_dicts()
+    pose = np.array([[f["ego_x"], f["ego_y"], f["ego_z"], f["ego_yaw"]] for f in rows])
+    origin = pose[0, :3].copy()
+    t_s = (np.array([f["timestamp_us"] for f in rows]) - rows[0]["timestamp_us"]) / 1e6
+    K, sensor2ego = ds.camera(log_id)
+    w, h = ds.image_size
+    video = ds.video_path(log_id)
+    with rrd.recording(out, "dawn-data preview", log_id) as rec:
+        rec.log(
+            "origin", rr.TextDocument(f"{log_id}: world = map frame less {origin.tolist()} m"), static=True
+        )
+        for layer in _map_layers(ds, log_id):
+            rings = [np.asarray(r.coords)[:, :2] - origin[:2] for r in _rings(ds.map_polygons(log_id, layer))]
+            rec.log(
+                f"world/map/{layer}",
+                rr.LineStrips3D(rrd.ground_strips(rings), colors=[[110, 110, 110]]),
+                static=True,
+            )
+        rec.log(
+            "world/ego_path", rr.LineStrips3D([pose[:, :3] - origin], colors=[[160, 160, 160]]), static=True
+        )
+        rec.log("world/ego/box", rrd.ego_box(EGO_LENGTH, EGO_WIDTH), static=True)
+        rrd.log_camera(rec, "world/ego/camera", K, sensor2ego, w, h, static=True)
+        asset = rr.AssetVideo(path=video)
+        rec.log("world/ego/camera", asset, static=True)
+        frame_ns = asset.read_frame_timestamps_nanos()
+        if len(frame_ns) != len(rows):
+            raise DawnDataError(video, f"{len(frame_ns)} video frames, the log has {len(rows)} frames")
+        times = [rr.TimeColumn("frame", sequence=range(len(rows))), rr.TimeColumn("time", duration=t_s)]
+        rec.send_columns(
+            "world/ego/camera", indexes=times, columns=rr.VideoFrameReference.columns_nanos(frame_ns)
+        )
+        for k, f in enumerate(rows):
+            rec.set_time("frame", sequence=k)
+            rec.set_time("time", duration=float(t_s[k]))
+            rec.log(
+                "world/ego",
+                rr.Transform3D(
+                    translation=pose[k, :3] - origin, rotation_axis_angle=rrd.yaw_rotation(pose[k, 3])
+                ),
+            )
+            ahead = pose[k + 1 : k + 1 + future]
+            path = poses_in_frame(ahead[:, 0], ahead[:, 1], ahead[:, 3], *pose[k, [0, 1, 3]])
+            rec.log(
+                "world/ego/future",
+                rr.LineStrips3D(rrd.ground_strips([np.r_[[[0.0, 0.0, 0.0]], path]]), colors=[GROUND_TRUTH]),
+            )
+            if f["agents"] is not None:
+                rec.log("world/agents", rrd.agent_boxes(f["agents"], origin))
+            if f["ego_vx"] is not None:
+                rec.log("ego/speed", rr.Scalars(float(np.hypot(f["ego_vx"], f["ego_vy"] or 0.0))))
+            if f["caption"]:
+                rec.log("caption", rr.TextLog(f["caption"]))
+    return Path(out)
+
+
+def _map_layers(ds: Dataset, log_id: str) -> list[str]:
+    import polars as pl
+
+    path = ds.map_path(log_id)
+    return (
+        sorted(pl.read_parquet(path, columns=["layer"])["layer"].unique().to_list()) if path.exists() else []
+    )
+
+
+def _rings(polygons: list) -> list:
+    """Every exterior and interior ring of (multi)polygons."""
+    out = []
+    for poly in polygons:
+        for g in getattr(poly, "geoms", [poly]):
+            out.append(g.exterior)
+            out.extend(g.interiors)
     return out
