@@ -278,7 +278,13 @@ def ablate(
 def visualize(
     checkpoint: Path = typer.Option(..., "--checkpoint", help="Stage-4 run folder or checkpoint."),
     data: Path = typer.Option(..., "--data", help="Unified dataset with its window index."),
-    out: Path = typer.Option(..., "--out", help="Folder for the pictures."),
+    out: Optional[Path] = typer.Option(None, "--out", help="Folder for the pictures."),
+    rrd: Optional[Path] = typer.Option(
+        None,
+        "--rrd",
+        help="Also (or instead) write FILE.rrd, a Rerun recording of the drawn windows: every round's "
+        "modes and scores, the decoded plan, the recorded future (needs rerun-sdk).",
+    ),
     windows_count: int = typer.Option(8, "--windows", min=1, help="Number of windows to draw."),
     split: str = typer.Option("val,test", "--split", help="Splits to draw windows from (comma-separated)."),
     protocol: str = typer.Option(
@@ -291,18 +297,25 @@ def visualize(
     device: Optional[str] = typer.Option(None, "--device", help="cpu or cuda (default: GPU if any)."),
     seed: int = typer.Option(0, "--seed", help="Seed of the diffusion noise."),
 ) -> None:
-    """Front view with the planned modes and the recorded future, a BEV panel, and the metric vs rounds."""
+    """Front view with the planned modes and the recorded future, a BEV panel, and the metric vs rounds;
+    or a Rerun recording of every round."""
     from dawn_data.dataset import Dataset
     from dawn_model.ablate import Ablation, headline
     from dawn_model.evaluate import encode_windows, eval_windows, load_dawn, plan_windows
-    from dawn_model.visualize import plot_metric_vs_rounds, write_window_panels
+    from dawn_model.visualize import plot_metric_vs_rounds, write_rounds_rrd, write_window_panels
 
+    if out is None and rrd is None:
+        raise typer.BadParameter("give --out FOLDER, --rrd FILE.rrd, or both")
     model, _ = load_dawn(checkpoint, _device(device))
     ds = Dataset(data)
     few = eval_windows(ds, model, _splits(split), limit=windows_count, with_train=False)
     z, c = encode_windows(model, few)
-    paths = write_window_panels(few, plan_windows(model, z, c, seed=seed), out, windows_count)
-    if rounds_plot:
+    paths = []
+    if rrd is not None:
+        paths.append(write_rounds_rrd(few, model, z, c, rrd, seed=seed))
+    if out is not None:
+        paths += write_window_panels(few, plan_windows(model, z, c, seed=seed), out, windows_count)
+    if rounds_plot and out is not None:
         scored = eval_windows(ds, model, _splits(split), limit=limit, with_train=False)
         ab = Ablation(model, scored, protocol, seed)
         rows = {str(k): ab.run(latency=False, rounds=k) for k in range(0, 7)}

@@ -66,6 +66,7 @@ class PlanOutput:
     modes: Tensor  # (B, M, H, 3) metres
     scores: Tensor  # (B, M) mode probabilities
     hypotheses: list[Tensor] = field(default_factory=list)  # a_0 ... a_K, each (B, M, H, 3) metres
+    hypothesis_scores: list[Tensor] = field(default_factory=list)  # a_0 ... a_K: (B, M) mode probabilities
     worlds: list[Tensor] = field(default_factory=list)  # z_fut per round: (B, M, F, Nz, D) or (B, F, Nz, D)
 
 
@@ -266,6 +267,7 @@ class DAWN(nn.Module):
             modes=modes,
             scores=scores,
             hypotheses=[self.normalizer.denormalize(h.trajectory) for h in hypotheses],
+            hypothesis_scores=[h.logits.float().softmax(dim=-1) for h in hypotheses],
             worlds=worlds,
         )
 

@@ -1,5 +1,6 @@
-"""`dawn-model visualize`: planned modes and the recorded future on the front view and in BEV, and
-the chosen protocol's headline metric against the number of interactive rounds."""
+"""`dawn-model visualize`: planned modes and the recorded future on the front view and in BEV, the
+chosen protocol's headline metric against the number of interactive rounds, and a Rerun recording of
+every round's modes and scores."""
 
 from __future__ import annotations
 
@@ -7,8 +8,12 @@ from pathlib import Path
 
 import cv2
 import numpy as np
+import torch
 
 from dawn_data.drawing import (
+    DRIVABLE,
+    EGO_LENGTH,
+    EGO_WIDTH,
     GROUND_TRUTH,
     MODE_COLOURS,
     AnchorScene,
@@ -19,6 +24,7 @@ from dawn_data.drawing import (
     label,
     write_png,
 )
+from dawn_model.dawn import DAWN
 from dawn_model.evaluate import EvalWindows, Plans
 
 UPSCALE_TO = 512  # front views narrower than this are enlarged so the drawn paths stay legible
@@ -109,3 +115,129 @@ def plot_metric_vs_rounds(rows: dict[str, dict[str, float]], metric: str, path: 
     plt.close(fig)
     tmp.replace(path)
     return path
+
+
+@torch.no_grad()
+def write_rounds_rrd(
+    data: EvalWindows, model: DAWN, z: torch.Tensor, c: torch.Tensor, out: Path, seed: int = 0, **options
+) -> Path:
+    """A Rerun recording of planning on each window, in its anchor frame (x forward, y left).
+
+    Timeline `window` (0, 1, ... over the windows drawn; `window` holds each one's id). Per window:
+    world/rounds/K (the M modes of hypothesis a_K, for every round K = 0 (proposal) ... rounds) with
+    scores/round_K (that round's mode probabilities), world/plan (the decoded modes, the top one
+    widest) with scores/plan, world/recorded_future, world/history, world/agents, world/drivable_area,
+    world/ego/camera (the anchor frame's image, drawn under the paths), and metrics/final_l2/...
+    (distance of each round's top mode to the recorded future at its last pose, metres).
+    """
+    from dawn_data import rrd
+    from dawn_model.train.video_data import ReaderPool, read_frames
+
+    rr = rrd.require_rerun()
+    # Batches and noise as plan_windows draws them, so the plan matches the pictures of the same seed.
+    gen, batch = torch.Generator(device=model.device).manual_seed(seed), 32
+    results = [
+        model.interact(z[i : i + batch], c[i : i + batch], generator=gen, **options)
+        for i in range(0, len(z), batch)
+    ]
+    rounds = [
+        torch.cat([r.hypotheses[k] for r in results]).cpu().numpy() for k in range(len(results[0].hypotheses))
+    ]
+    round_scores = [
+        torch.cat([r.hypothesis_scores[k] for r in results]).cpu().numpy() for k in range(len(rounds))
+    ]
+    modes = torch.cat([r.modes for r in results]).cpu().numpy()
+    scores = torch.cat([r.scores for r in results]).cpu().numpy()
+    cams = dict(zip(data.dataset.logs["log_id"].to_list(), data.dataset.logs["camera"].to_list()))
+    horizon = modes.shape[2]
+    pool = ReaderPool()
+    try:
+        with rrd.recording(out, "dawn-model visualize", f"rounds-{seed}") as rec:
+            rec.log("world/ego/box", rrd.ego_box(EGO_LENGTH, EGO_WIDTH), static=True)
+            for i, s in enumerate(data.scenes):
+                rec.set_time("window", sequence=i)
+                log, anchor = s.log_id, s.anchor_frame
+                gt = s.future[:horizon]
+                image = read_frames(
+                    pool, data.dataset.root / "videos" / cams[log] / f"{log}.mp4", anchor, anchor
+                )[0]
+                K, sensor2ego = data.dataset.camera(log)
+                rrd.log_camera(
+                    rec, "world/ego/camera", K, sensor2ego, image.shape[1], image.shape[0], static=False
+                )
+                jpeg = cv2.imencode(".jpg", cv2.cvtColor(image, cv2.COLOR_RGB2BGR))[1].tobytes()
+                rec.log("world/ego/camera", rr.EncodedImage(contents=jpeg, media_type="image/jpeg"))
+                rec.log("world/recorded_future", _strips([gt], [GROUND_TRUTH], ["recorded"], 0.12))
+                rec.log(
+                    "world/history", _strips([s.history], [(160, 160, 160)], ["history"], 0.06, start=False)
+                )
+                boxes = s.agents[0]
+                rec.log("world/agents", _scene_boxes(boxes))
+                rings = [
+                    np.asarray(g.exterior.coords)[:, :2]
+                    for p in s.drivable_area
+                    for g in getattr(p, "geoms", [p])
+                ]
+                rec.log("world/drivable_area", rr.LineStrips3D(rrd.ground_strips(rings), colors=[DRIVABLE]))
+                lines = [f"{s.window_id}  command {s.command}  speed {np.hypot(*s.velocity):.1f} m/s"]
+                for k, (traj, p) in enumerate(zip(rounds, round_scores)):
+                    name = f"round_{k}"
+                    rec.log(f"world/rounds/{k}", _mode_strips(traj[i], p[i], f"a_{k}"))
+                    rec.log(f"scores/{name}", rr.BarChart(p[i]))
+                    err = float(np.hypot(*(traj[i, p[i].argmax(), -1, :2] - gt[-1, :2])))
+                    rec.log(f"metrics/final_l2/{name}", rr.Scalars(err))
+                    lines.append(f"a_{k}: top mode {p[i].argmax()} p={p[i].max():.2f}, final L2 {err:.2f} m")
+                rec.log("world/plan", _mode_strips(modes[i], scores[i], "plan"))
+                rec.log("scores/plan", rr.BarChart(scores[i]))
+                err = float(np.hypot(*(modes[i, scores[i].argmax(), -1, :2] - gt[-1, :2])))
+                rec.log("metrics/final_l2/plan", rr.Scalars(err))
+                lines.append(
+                    f"plan: top mode {scores[i].argmax()} p={scores[i].max():.2f}, final L2 {err:.2f} m"
+                )
+                rec.log("window", rr.TextDocument("\n".join(lines)))
+    finally:
+        pool.close()
+    return Path(out)
+
+
+def _strips(paths: list[np.ndarray], colours: list, labels: list[str], radius: float, start: bool = True):
+    """Ground paths (N, >=2) as LineStrips3D, each starting at the ego (origin) unless start=False."""
+    import rerun as rr
+
+    from dawn_data import rrd
+
+    rings = [np.r_[[[0.0, 0.0]], p[:, :2]] if start else p[:, :2] for p in paths]
+    return rr.LineStrips3D(rrd.ground_strips(rings, z=0.05), colors=colours, labels=labels, radii=radius)
+
+
+def _mode_strips(traj: np.ndarray, probs: np.ndarray, prefix: str):
+    """(M, H, 3) modes + (M,) probabilities -> one strip per mode, the top mode widest."""
+    import rerun as rr
+
+    from dawn_data import rrd
+
+    top = int(probs.argmax())
+    return rr.LineStrips3D(
+        rrd.ground_strips([np.r_[[[0.0, 0.0]], m[:, :2]] for m in traj], z=0.1),
+        colors=[MODE_COLOURS[m % len(MODE_COLOURS)] for m in range(len(traj))],
+        labels=[f"{prefix} mode {m} p={p:.2f}" for m, p in enumerate(probs)],
+        radii=[0.15 if m == top else 0.05 for m in range(len(traj))],
+    )
+
+
+def _scene_boxes(boxes):
+    """Anchor-frame Boxes (x, y, yaw, length, width, ...) as Boxes3D on the ground."""
+    import rerun as rr
+
+    from dawn_data import rrd
+
+    b = boxes.box
+    height = 1.6  # the scene boxes carry footprints only
+    return rr.Boxes3D(
+        centers=np.c_[b[:, :2], np.full(len(b), height / 2)],
+        half_sizes=np.c_[b[:, 3:5] / 2, np.full(len(b), height / 2)],
+        rotation_axis_angles=[rrd.yaw_rotation(y) for y in b[:, 2]],
+        colors=[rrd.track_colour(t) for t in boxes.track_id],
+        labels=list(boxes.category),
+        show_labels=False,
+    )

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import importlib.util
 import json
 from pathlib import Path
 
@@ -151,8 +152,14 @@ def test_visualize_and_plan(trained, tmp_path):
         "val",
         "--limit",
         4,
+        *(["--rrd", tmp_path / "rounds.rrd"] if importlib.util.find_spec("rerun") else []),
     )
     assert "windows.png" in out and (tmp_path / "rounds.png").exists()
+    if importlib.util.find_spec("rerun"):  # tests/test_rerun_recordings.py checks the content
+        from rerun.chunk import RrdReader
+
+        entities = {c.entity_path for c in RrdReader(tmp_path / "rounds.rrd").store().stream()}
+        assert {"/world/rounds/0", "/world/rounds/1", "/world/plan", "/world/recorded_future"} <= entities
     pngs = sorted(tmp_path.glob("window-*.png"))
     assert len(pngs) == 2
     import cv2
