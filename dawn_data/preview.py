@@ -89,7 +89,8 @@ def write_rrd(root: str | Path, log_id: str, out: str | Path, future: int = 8) -
     K, sensor2ego = ds.camera(log_id)
     w, h = ds.image_size
     video = ds.video_path(log_id)
-    with rrd.recording(out, "dawn-data preview", log_id) as rec:
+    layout = _preview_layout(captions=any(f["caption"] for f in rows))
+    with rrd.recording(out, "dawn-data preview", log_id, blueprint=layout) as rec:
         rec.log(
             "origin", rr.TextDocument(f"{log_id}: world = map frame less {origin.tolist()} m"), static=True
         )
@@ -97,11 +98,13 @@ def write_rrd(root: str | Path, log_id: str, out: str | Path, future: int = 8) -
             rings = [np.asarray(r.coords)[:, :2] - origin[:2] for r in _rings(ds.map_polygons(log_id, layer))]
             rec.log(
                 f"world/map/{layer}",
-                rr.LineStrips3D(rrd.ground_strips(rings), colors=[[110, 110, 110]]),
+                rr.LineStrips3D(rrd.ground_strips(rings), colors=[[110, 110, 110]], radii=0.05),
                 static=True,
             )
         rec.log(
-            "world/ego_path", rr.LineStrips3D([pose[:, :3] - origin], colors=[[160, 160, 160]]), static=True
+            "world/ego_path",
+            rr.LineStrips3D([pose[:, :3] - origin], colors=[[160, 160, 160]], radii=0.08),
+            static=True,
         )
         rec.log("world/ego/box", rrd.ego_box(EGO_LENGTH, EGO_WIDTH), static=True)
         rrd.log_camera(rec, "world/ego/camera", K, sensor2ego, w, h, static=True)
@@ -127,7 +130,9 @@ def write_rrd(root: str | Path, log_id: str, out: str | Path, future: int = 8) -
             path = poses_in_frame(ahead[:, 0], ahead[:, 1], ahead[:, 3], *pose[k, [0, 1, 3]])
             rec.log(
                 "world/ego/future",
-                rr.LineStrips3D(rrd.ground_strips([np.r_[[[0.0, 0.0, 0.0]], path]]), colors=[GROUND_TRUTH]),
+                rr.LineStrips3D(
+                    rrd.ground_strips([np.r_[[[0.0, 0.0, 0.0]], path]]), colors=[GROUND_TRUTH], radii=0.12
+                ),
             )
             if f["agents"] is not None:
                 rec.log("world/agents", rrd.agent_boxes(f["agents"], origin))
@@ -155,3 +160,24 @@ def _rings(polygons: list) -> list:
             out.append(g.exterior)
             out.extend(g.interiors)
     return out
+
+
+def _preview_layout(captions: bool):
+    """The viewer's default layout: the 3D world beside the camera (with paths, boxes and map drawn
+    into it), the ego's speed and, where the log has them, its captions."""
+    import rerun.blueprint as rrb
+
+    from dawn_data import rrd
+
+    side = [
+        rrd.camera_view("/world/ego/camera", "/world/agents", "/world/ego/future", "/world/map/**"),
+        rrb.TimeSeriesView(origin="/ego", name="ego"),
+    ]
+    if captions:
+        side.append(rrb.TextLogView(origin="/caption", name="caption"))
+    return rrb.Blueprint(
+        rrb.Horizontal(
+            rrb.Spatial3DView(origin="/world", name="world"), rrb.Vertical(*side), column_shares=[3, 2]
+        ),
+        collapse_panels=True,
+    )

@@ -30,8 +30,9 @@ def require_rerun():
 
 
 @contextmanager
-def recording(path: str | Path, application_id: str, recording_id: str) -> Iterator:
-    """A RecordingStream saving to `path`; the file appears only when the block completes.
+def recording(path: str | Path, application_id: str, recording_id: str, blueprint=None) -> Iterator:
+    """A RecordingStream saving to `path` (with `blueprint` as the viewer's default layout); the file
+    appears only when the block completes.
 
     Wall-clock and log-tick timelines are left out, so a recording depends only on what is logged.
     """
@@ -44,7 +45,7 @@ def recording(path: str | Path, application_id: str, recording_id: str) -> Itera
     rec = rr.RecordingStream(application_id, recording_id=recording_id, send_properties=False)
     rec.set_log_time_enabled(False)
     rec.set_log_tick_enabled(False)
-    rec.save(tmp)
+    rec.save(tmp, default_blueprint=blueprint)
     try:
         rec.log("world", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
         yield rec
@@ -55,6 +56,13 @@ def recording(path: str | Path, application_id: str, recording_id: str) -> Itera
         rec.disconnect()
         tmp.unlink(missing_ok=True)
         raise
+
+
+def camera_view(camera: str, *overlays: str):
+    """A 2D view of a camera entity with 3D entities drawn into it (through its pinhole)."""
+    import rerun.blueprint as rrb
+
+    return rrb.Spatial2DView(origin=camera, contents=["$origin/**", *overlays], name="camera")
 
 
 def yaw_rotation(yaw: float):

@@ -152,7 +152,9 @@ def write_rounds_rrd(
     horizon = modes.shape[2]
     pool = ReaderPool()
     try:
-        with rrd.recording(out, "dawn-model visualize", f"rounds-{seed}") as rec:
+        with rrd.recording(
+            out, "dawn-model visualize", f"rounds-{seed}", blueprint=_rounds_layout(len(rounds))
+        ) as rec:
             rec.log("world/ego/box", rrd.ego_box(EGO_LENGTH, EGO_WIDTH), static=True)
             for i, s in enumerate(data.scenes):
                 rec.set_time("window", sequence=i)
@@ -222,6 +224,7 @@ def _mode_strips(traj: np.ndarray, probs: np.ndarray, prefix: str):
         colors=[MODE_COLOURS[m % len(MODE_COLOURS)] for m in range(len(traj))],
         labels=[f"{prefix} mode {m} p={p:.2f}" for m, p in enumerate(probs)],
         radii=[0.15 if m == top else 0.05 for m in range(len(traj))],
+        show_labels=False,  # shown on hover: six labels per round would hide the paths
     )
 
 
@@ -240,4 +243,30 @@ def _scene_boxes(boxes):
         colors=[rrd.track_colour(t) for t in boxes.track_id],
         labels=list(boxes.category),
         show_labels=False,
+    )
+
+
+def _rounds_layout(rounds: int):
+    """The viewer's default layout: the anchor-frame world beside the camera with the paths drawn into
+    it, every round's scores, the final-pose errors, and the window's summary."""
+    import rerun.blueprint as rrb
+
+    from dawn_data import rrd
+
+    overlays = ("/world/rounds/**", "/world/plan", "/world/recorded_future", "/world/agents")
+    scores = [rrb.BarChartView(origin=f"/scores/round_{k}", name=f"scores a_{k}") for k in range(rounds)]
+    return rrb.Blueprint(
+        rrb.Horizontal(
+            rrb.Vertical(
+                rrb.Spatial3DView(origin="/world", name="world (anchor frame)"),
+                rrb.TextDocumentView(origin="/window", name="window"),
+                row_shares=[4, 1],
+            ),
+            rrb.Vertical(
+                rrd.camera_view("/world/ego/camera", *overlays),
+                rrb.Horizontal(*scores, rrb.BarChartView(origin="/scores/plan", name="scores plan")),
+                rrb.TimeSeriesView(origin="/metrics", name="final-pose L2 (m)"),
+            ),
+        ),
+        collapse_panels=True,
     )

@@ -8,6 +8,9 @@
 # LeRobotDataset (pyav and, where the system's FFmpeg libraries let it load, torchcodec) and compares
 # every frame, pose, action, task and video frame with the unified dataset; it also checks the export's
 # files against what LeRobot's own writer records, and reads the dataset cards with `datasets`.
+# torchcodec (LeRobot's default decoder) loads only where the system has FFmpeg's shared libraries
+# (Debian: apt-get install libavcodec-dev libavformat-dev libavutil-dev ...); without them the script
+# says so and checks the pyav decoder alone.
 #
 # lerobot cannot share this project's environment (it needs Python >= 3.12, numpy >= 2 and its own
 # torch), so it lives in LEROBOT_VENV (default build/lerobot-venv), built on first use from a Python
@@ -70,6 +73,6 @@ done
 echo "wrote ${#SOURCES[@]} synthetic corpora, converted and exported them in $(( $(date +%s) - start )) s"
 start=$(date +%s)
 status=0
-"$VENV/bin/python" scripts/check_lerobot.py "${pairs[@]}" 2> >(grep -v -e '^Svt\[' -e 'it/s\]' -e 'examples/s\]' >&2) || status=$?
+"$VENV/bin/python" scripts/check_lerobot.py "${pairs[@]}" 2> >(grep -v -e '^Svt\[' -e 'it/s\]' -e 'examples/s\]' -e 'moov atom' >&2) || status=$?
 echo "compared in $(( $(date +%s) - start )) s"
 exit $status
