@@ -112,6 +112,7 @@ def test_episodes_index_frames_exactly(exported, pattern_dataset):
     for e, ep in enumerate(reader.episodes):
         n = logs[ep["log_id"]]["num_frames"]
         assert ep["episode_index"] == e and ep["length"] == n and ep["split"] == logs[ep["log_id"]]["split"]
+        assert ep["resample_gaps"] == logs[ep["log_id"]]["resample_gaps"]
         assert (ep["dataset_from_index"], ep["dataset_to_index"]) == (start, start + n)
         # Segment boundaries are whole frames: exact, not accumulated durations.
         assert ep[f"videos/{VIDEO_KEY}/from_timestamp"] == start / 2

@@ -1,9 +1,10 @@
 """`dawn-data export lerobot`: a unified dataset as a LeRobot dataset (format v3.0).
 
 One episode per log. Episodes are ordered by split (train, val, test), then by log id, so that
-info.json's `splits` ranges name each split exactly; meta/episodes keeps each episode's `log_id`
-and `split`. Frames map one to one (frame k of a log is frame k of its episode), and the videos are
-the unified dataset's own H.264 streams joined without re-encoding.
+info.json's `splits` ranges name each split exactly; meta/episodes keeps each episode's `log_id`,
+`split`, `resample_gaps` and pose origin (`ego_origin_x/y/z`) beside LeRobot's own columns. Frames
+map one to one (frame k of a log is frame k of its episode), and the videos are the unified dataset's
+own H.264 streams joined without re-encoding.
 
 Features of a frame (what each one may know is the unified schema's rule):
 - `observation.images.CAMERA`: the camera video.
@@ -303,6 +304,7 @@ def export_lerobot(
                         "log_id": lid,
                         "split": log["split"],
                         "origin": frames.select(POSE_COLUMNS[:3]).row(0),
+                        "resample_gaps": log["resample_gaps"],
                     }
                 )
                 total += frames.height
@@ -405,7 +407,7 @@ def _write_episodes(
         chunk, file, _ = rolling.place(len(json.dumps(row)))
         row["meta/episodes/chunk_index"], row["meta/episodes/file_index"] = chunk, file
         # Beyond LeRobot's own columns: where the episode comes from, and its pose origin.
-        row["log_id"], row["split"] = ep["log_id"], ep["split"]
+        row["log_id"], row["split"], row["resample_gaps"] = ep["log_id"], ep["split"], ep["resample_gaps"]
         row.update(zip(("ego_origin_x", "ego_origin_y", "ego_origin_z"), map(float, ep["origin"])))
         placed.setdefault((chunk, file), []).append(row)
     for (chunk, file), part in placed.items():
@@ -424,6 +426,8 @@ def _episodes_schema(row: dict[str, Any], video_key: str) -> pa.Schema:
             typ = pa.list_(pa.string())
         elif name in ("log_id", "split"):
             typ = pa.string()
+        elif name == "resample_gaps":
+            typ = pa.int32()
         elif name.startswith("ego_origin_") or (
             name.startswith(f"videos/{video_key}/") and name.endswith("_timestamp")
         ):
@@ -509,6 +513,7 @@ dataset = LeRobotDataset("local/driving", root="path/to/this/folder")
   LeRobot's `delta_timestamps`.
 - task: the frame's caption where it has one, else its driving command in words.
 
-`meta/episodes` also names each episode's source `log_id` and `split`.
+`meta/episodes` also names each episode's source `log_id` and `split`, and its `resample_gaps`: time slots
+the source had no frame for; where a log has one, the step from one frame to the next is longer there.
 """
     write_card(root / "README.md", header, body)
