@@ -14,8 +14,9 @@
 #
 # lerobot cannot share this project's environment (it needs Python >= 3.12, numpy >= 2 and its own
 # torch), so it lives in LEROBOT_VENV (default build/lerobot-venv), built on first use from a Python
-# >= 3.12 (LEROBOT_PYTHON, else python3.13 / python3.12 on PATH, else pyenv's). That first build
-# downloads torch with its CUDA libraries from PyPI: several GB. Needs `make install` first.
+# >= 3.12 (LEROBOT_PYTHON, else python3.13 / python3.12 on PATH, else pyenv's), with the tested pins of
+# scripts/check_lerobot.constraints.txt. That first build downloads torch with its CUDA libraries from
+# PyPI: several GB. Needs `make install` first.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
@@ -52,7 +53,7 @@ if ! "$VENV/bin/python" -c "import lerobot, sys; sys.exit(lerobot.__version__ !=
     rm -rf "$VENV"
     "$PY" -m venv "$VENV"
     "$VENV/bin/python" -m pip install --quiet --upgrade pip
-    "$VENV/bin/python" -m pip install --quiet "lerobot[dataset]==$LEROBOT_VERSION"
+    "$VENV/bin/python" -m pip install --quiet -c scripts/check_lerobot.constraints.txt "lerobot[dataset]==$LEROBOT_VERSION"
     echo "built $VENV in $(( $(date +%s) - start )) s ($(du -sh "$VENV" | cut -f1))"
 else
     echo "using $VENV (lerobot $LEROBOT_VERSION)"
