@@ -84,7 +84,9 @@ def select_shard(logs: list[str], shard: tuple[int, int] | None) -> list[str]:
     return [log for k, log in enumerate(sorted(logs)) if k % n == i]
 
 
-def _frame_rows(log_id: str, split: str, frames: list[FrameRecord]) -> pa.Table:
+def frame_rows(log_id: str, frames: list[FrameRecord], split: str) -> pa.Table:
+    """The frames-table rows of one log's selected frames (schemas/frames.json); `split` is the log's."""
+
     def agents(f: FrameRecord):
         if f.agents is None:
             return None
@@ -178,7 +180,7 @@ def convert_log(
             map_table.sort_by([("layer", "ascending"), ("element_index", "ascending")]), parts.map
         )
 
-    write_table_atomic(_frame_rows(log_id, split, frames), parts.frames)
+    write_table_atomic(frame_rows(log_id, frames, split), parts.frames)
     log_row = {
         "log_id": [log_id],
         "source": [record.source],
