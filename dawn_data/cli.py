@@ -1,4 +1,4 @@
-"""`dawn-data` command line: synth, convert, index, validate, info, preview."""
+"""`dawn-data` command line: synth, convert, index, validate, info, preview, export."""
 
 from __future__ import annotations
 
@@ -221,15 +221,82 @@ def info(dataset: Path = typer.Argument(..., help="Unified dataset folder.")) ->
 def preview(
     dataset: Path = typer.Argument(..., help="Unified dataset folder."),
     log: str = typer.Option(..., "--log", help="Log id to preview."),
-    out: Path = typer.Option(..., "--out", help="Output FILE.png (contact sheet) or FILE.mp4 (every frame)."),
+    out: Optional[Path] = typer.Option(
+        None, "--out", help="Output FILE.png (contact sheet) or FILE.mp4 (every frame)."
+    ),
+    rrd: Optional[Path] = typer.Option(
+        None,
+        "--rrd",
+        help="Also (or instead) write FILE.rrd, a Rerun recording of the log over time: camera video, "
+        "ego path, agent boxes, map polygons (needs rerun-sdk).",
+    ),
     frames: int = typer.Option(8, "--frames", min=1, help="Frames on the contact sheet."),
     future: int = typer.Option(8, "--future", min=1, help="Future poses drawn (0.5 s apart at 2 Hz)."),
 ) -> None:
-    """Front view with the future trajectory drawn on it, plus a BEV inset."""
-    from dawn_data.preview import write_preview
+    """Front view with the future trajectory drawn on it, plus a BEV inset; or a Rerun recording."""
+    from dawn_data.preview import write_preview, write_rrd
 
-    write_preview(dataset, log, out, frames=frames, future=future)
-    typer.echo(f"wrote {out}")
+    if out is None and rrd is None:
+        raise typer.BadParameter("give --out FILE.png|FILE.mp4, --rrd FILE.rrd, or both")
+    if out is not None:
+        write_preview(dataset, log, out, frames=frames, future=future)
+        typer.echo(f"wrote {out}")
+    if rrd is not None:
+        write_rrd(dataset, log, rrd, future=future)
+        typer.echo(f"wrote {rrd}")
+
+
+export_app = typer.Typer(
+    help="Write a unified dataset in another tool's format.", no_args_is_help=True, add_completion=False
+)
+app.add_typer(export_app, name="export")
+
+
+@export_app.command("lerobot")
+@bad_input_exits_1
+def export_lerobot(
+    dataset: Path = typer.Argument(..., help="Unified dataset folder."),
+    out: Path = typer.Option(..., "--out", help="Folder of the LeRobot dataset to write (must not exist)."),
+    tasks: str = typer.Option(
+        "auto", "--tasks", help="auto: a frame's caption where it has one, else its driving command; command."
+    ),
+    data_file_mb: int = typer.Option(
+        100, "--data-file-mb", min=1, help="Start a new data file past this size."
+    ),
+    video_file_mb: int = typer.Option(
+        200, "--video-file-mb", min=1, help="Start a new video file past this size."
+    ),
+    chunks_size: int = typer.Option(1000, "--chunks-size", min=1, help="Files per chunk-NNN folder."),
+    overwrite: bool = typer.Option(False, "--overwrite", help="Replace an existing folder at --out."),
+) -> None:
+    """LeRobot dataset v3.0: one episode per log, videos joined without re-encoding."""
+    from tqdm import tqdm
+
+    from dawn_data.export.lerobot import TASK_SOURCES, ExportOptions
+    from dawn_data.export.lerobot import export_lerobot as run_export
+
+    if tasks not in TASK_SOURCES:
+        raise typer.BadParameter(f"--tasks must be one of {', '.join(TASK_SOURCES)}")
+    bars: dict[str, tqdm] = {}
+
+    def progress(stage: str, done: int, total: int) -> None:
+        bar = bars.get(stage)
+        if bar is None:
+            bar = bars[stage] = tqdm(desc=f"export {stage}", total=total, unit="log", file=sys.stderr)
+        bar.update(done - bar.n)
+
+    options = ExportOptions(
+        tasks=tasks, chunks_size=chunks_size, data_file_mb=data_file_mb, video_file_mb=video_file_mb
+    )
+    try:
+        summary = run_export(dataset, out, options, overwrite=overwrite, progress=progress)
+    finally:
+        for bar in bars.values():
+            bar.close()
+    typer.echo(
+        f"wrote {summary.episodes} episodes, {summary.frames} frames, {summary.tasks} tasks "
+        f"({summary.data_files} data files, {summary.video_files} video files) to {summary.out}"
+    )
 
 
 def _register_cache() -> None:

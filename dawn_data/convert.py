@@ -85,8 +85,8 @@ def select_shard(logs: list[str], shard: tuple[int, int] | None) -> list[str]:
     return [log for k, log in enumerate(sorted(logs)) if k % n == i]
 
 
-def frame_rows(log_id: str, frames: list[FrameRecord]) -> pa.Table:
-    """The frames-table rows of one log's selected frames (schemas/frames.json)."""
+def frame_rows(log_id: str, frames: list[FrameRecord], split: str) -> pa.Table:
+    """The frames-table rows of one log's selected frames (schemas/frames.json); `split` is the log's."""
 
     def agents(f: FrameRecord):
         if f.agents is None:
@@ -110,6 +110,7 @@ def frame_rows(log_id: str, frames: list[FrameRecord]) -> pa.Table:
 
     columns = {
         "log_id": [log_id] * len(frames),
+        "split": [split] * len(frames),
         "frame_index": list(range(len(frames))),
         "timestamp_us": [f.timestamp_us for f in frames],
         "ego_x": [f.ego_x for f in frames],
@@ -186,7 +187,7 @@ def convert_log(
             map_table.sort_by([("layer", "ascending"), ("element_index", "ascending")]), parts.map
         )
 
-    write_table_atomic(frame_rows(log_id, frames), parts.frames)
+    write_table_atomic(frame_rows(log_id, frames, split), parts.frames)
     log_row = {
         "log_id": [log_id],
         "source": [record.source],

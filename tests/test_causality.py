@@ -47,7 +47,7 @@ def convert_rows(source: str, root: Path, log: str, options: dict) -> list[dict]
     """The frames-table rows the converter writes for one log (without encoding its video)."""
     record = get_source(source)(root, **options).read_log(log)
     frames, _ = select_frames(record, OPTIONS)
-    return frame_rows(record.log_id, frames).to_pylist()
+    return frame_rows(record.log_id, frames, "train").to_pylist()
 
 
 def change_frame(rows: list[dict]) -> int:
