@@ -556,7 +556,14 @@ def test_recordings_without_summary_read_the_same_and_keep_crc_checks(tmp_path, 
 
 @pytest.mark.parametrize(
     "message_encoding,schema_encoding",
-    [("protobuf", "protobuf"), ("flatbuffer", "flatbuffer"), ("json", "x-unheard-of"), ("cdr", "ros2idl")],
+    [
+        ("flatbuffer", "flatbuffer"),
+        ("json", "x-unheard-of"),
+        ("cdr", "ros2idl"),
+        ("protobuf", "jsonschema"),
+        ("ros1", "ros2msg"),
+        ("cdr", "ros1msg"),
+    ],
 )
 def test_unknown_encodings_name_file_and_topic(tmp_path, message_encoding, schema_encoding):
     path = tmp_path / "odd.mcap"

@@ -47,12 +47,21 @@ def frames_of(rec: Recording, opts: McapOptions) -> list[FrameRecord]:
     t_pose = (rec.pose_t - int(rec.pose_t[0])) * 1e-9
     dyn = pose_dynamics(t_pose, rec.pose_xyz[:, :2], rec.pose_yaw, rec.pose_twist)
     stream = ImageStream(
-        rec.path, rec.image_channel, rec.image_decoder, rec.image_log_times, opts.validate_crc
+        rec.path,
+        rec.image_channel,
+        rec.image_decoder,
+        rec.image_log_times,
+        opts.validate_crc,
+        rec.image_keyframes,
     )
     w, h = rec.image_size
     latest = np.searchsorted(rec.pose_t, rec.image_stamps, side="right") - 1  # (M,) pose at or before
+    # video frames before the stream's first keyframe cannot be decoded from what came before them
+    first_key = int(np.argmax(rec.image_keyframes)) if rec.image_keyframes is not None else 0
     frames, dropped = [], 0
     for k, j in enumerate(latest):
+        if k < first_key:
+            continue
         age = (int(rec.image_stamps[k]) - int(rec.pose_t[j])) * 1e-9 if j >= 0 else math.inf
         vx, vy, yaw_rate = (float(dyn[name][j]) for name in ("vx", "vy", "yaw_rate")) if j >= 0 else (0, 0, 0)
         if age > MAX_POSE_AGE_S or (age > 0 and not all(map(math.isfinite, (vx, vy, yaw_rate)))):
@@ -90,9 +99,11 @@ def frames_of(rec: Recording, opts: McapOptions) -> list[FrameRecord]:
                 image_path=f"{rec.path} ({rec.image_channel.topic} @ {log_time})",
             )
         )
+    if first_key:
+        rec.notes.append(f"{first_key} video frames before the first keyframe dropped")
     if dropped:
         rec.notes.append(
-            f"{dropped} of {len(latest)} images without a pose (with a velocity) at most "
+            f"{dropped} of {len(latest) - first_key} images without a pose (with a velocity) at most "
             f"{MAX_POSE_AGE_S:g} s before them dropped"
         )
     return frames

@@ -1,27 +1,35 @@
-"""MCAP messages this reader decodes, normalised across encodings (Foxglove JSON, ROS 2 CDR)."""
+"""MCAP messages this reader decodes, normalised across encodings.
+
+Encodings: Foxglove JSON (jsonschema), Foxglove protobuf (a FileDescriptorSet per schema, decoded by
+mcap-protobuf-support), ROS 2 CDR (ros2msg, mcap-ros2-support) and ROS 1 (ros1msg,
+mcap-ros1-support). A message's layout follows its schema's family: `foxglove.*` messages carry
+`timestamp` and `frame_id` at the top, ROS messages a `header`; the stamp's field names follow the
+encoding (JSON sec/nsec, protobuf seconds/nanos, ROS 2 sec/nanosec, ROS 1 secs/nsecs).
+"""
 
 from __future__ import annotations
 
 import base64
 import binascii
+import importlib
 import json
 import math
 from collections.abc import Callable
 from dataclasses import dataclass
+from functools import lru_cache
 from pathlib import Path
-from types import SimpleNamespace
 from typing import Any
 
 import cv2
 import numpy as np
 from mcap.records import Channel, Schema
-from mcap_ros2.decoder import DecoderFactory as Ros2DecoderFactory
 
 from dawn_data.errors import DawnDataError
 
 # schema name ("pkg/msg/Type" and "pkg/Type" alike) -> what the message holds
 SCHEMA_KINDS: dict[str, str] = {
     "foxglove.CompressedImage": "image",
+    "foxglove.CompressedVideo": "video",
     "sensor_msgs/CompressedImage": "image",
     "foxglove.PoseInFrame": "pose_in_frame",
     "geometry_msgs/PoseStamped": "pose_stamped",
@@ -33,13 +41,42 @@ SCHEMA_KINDS: dict[str, str] = {
     "foxglove.CameraCalibration": "calibration",
     "sensor_msgs/CameraInfo": "camera_info",
 }
-POSE_KINDS = ("pose_in_frame", "pose_stamped", "pose_cov_stamped", "odometry", "transform")
+CAMERA_KINDS = ("image", "video")
+# in order of preference for the default pose topic
+POSE_KINDS = (
+    "pose_in_frame",
+    "pose_stamped",
+    "pose_cov_stamped",
+    "odometry",
+    "transform",
+    "transforms",
+    "tf",
+)
 STATIC_KINDS = ("transform", "transforms", "tf")
 CALIBRATION_KINDS = ("calibration", "camera_info")
 # (message encoding, schema encoding) pairs this reader decodes
-ENCODINGS = {("json", "jsonschema"), ("json", ""), ("cdr", "ros2msg")}
+ENCODINGS = {
+    ("json", "jsonschema"),
+    ("json", ""),
+    ("protobuf", "protobuf"),
+    ("cdr", "ros2msg"),
+    ("ros1", "ros1msg"),
+}
+# the decoder package of each binary encoding: (module, what the user installs)
+BINARY_DECODERS = {
+    "protobuf": ("mcap_protobuf.decoder", "mcap-protobuf-support"),
+    "cdr": ("mcap_ros2.decoder", "mcap-ros2-support"),
+    "ros1": ("mcap_ros1.decoder", "mcap-ros1-support"),
+}
+# stamp field names (seconds, nanoseconds) per message encoding
+TIME_FIELDS = {
+    "json": ("sec", "nsec"),
+    "protobuf": ("seconds", "nanos"),
+    "cdr": ("sec", "nanosec"),
+    "ros1": ("secs", "nsecs"),
+}
 IMAGE_FORMATS = ("jpeg", "jpg", "png", "webp")
-MAX_SEC = 2**32 - 1  # stamps are 32-bit seconds in both Foxglove and ROS 2
+MAX_SEC = 2**32 - 1  # stamps are 32-bit seconds in Foxglove and ROS (uint32 in ROS 1, int32 in ROS 2)
 MAX_PIXELS = 2**31 - 1
 
 
@@ -92,17 +129,30 @@ class _Bad(Exception):
     """A malformed field; the channel decoder turns it into a DawnDataError naming file and topic."""
 
 
+_LEAVES = (str, bytes, bytearray, int, float, bool, list, tuple, type(None))
+
+
 def _field(obj: Any, name: str) -> Any:
-    # JSON objects are dicts; decoded ROS 2 messages are SimpleNamespace subclasses
+    # JSON objects are dicts; decoded protobuf, ROS 1 and ROS 2 messages are objects with attributes
     if isinstance(obj, dict):
         if name not in obj:
             raise _Bad(f"missing field {name!r}")
         return obj[name]
-    if isinstance(obj, SimpleNamespace):
-        if not hasattr(obj, name):
+    if isinstance(obj, _LEAVES):
+        raise _Bad(f"expected an object holding {name!r}, got {type(obj).__name__}")
+    if hasattr(obj, "DESCRIPTOR") and hasattr(obj, "HasField"):  # a protobuf message
+        if name not in obj.DESCRIPTOR.fields_by_name:
+            raise _Bad(f"missing field {name!r}")
+        try:
+            present = obj.HasField(name)
+        except ValueError:  # repeated fields and proto3 scalars have no presence: their default is a value
+            present = True
+        if not present:
             raise _Bad(f"missing field {name!r}")
         return getattr(obj, name)
-    raise _Bad(f"expected an object holding {name!r}, got {type(obj).__name__}")
+    if not hasattr(obj, name):
+        raise _Bad(f"missing field {name!r}")
+    return getattr(obj, name)
 
 
 def _real(obj: Any, name: str) -> float:
@@ -143,19 +193,11 @@ def _quat(obj: Any) -> tuple[float, float, float, float]:
     return q[0] / n, q[1] / n, q[2] / n, q[3] / n
 
 
-def _foxglove_time(obj: Any) -> int:
-    t = _field(obj, "timestamp")
-    return _int(t, "sec", 0, MAX_SEC) * 1_000_000_000 + _int(t, "nsec", 0, 999_999_999)
-
-
-def _ros_time(obj: Any) -> int:
-    header = _field(obj, "header")
-    t = _field(header, "stamp")
-    return _int(t, "sec", 0, MAX_SEC) * 1_000_000_000 + _int(t, "nanosec", 0, 999_999_999)
-
-
-def _ros_frame(obj: Any) -> str:
-    return _str(_field(obj, "header"), "frame_id")
+def _sequence(obj: Any, name: str) -> Any:
+    v = _field(obj, name)
+    if isinstance(v, (str, bytes, bytearray, dict)) or not hasattr(v, "__len__"):
+        raise _Bad(f"field {name!r} must be a list")
+    return v
 
 
 def _numbers(obj: Any, name: str, count: int) -> tuple[float, ...]:
@@ -168,6 +210,22 @@ def _numbers(obj: Any, name: str, count: int) -> tuple[float, ...]:
             raise _Bad(f"field {name!r} must hold finite numbers")
         out.append(float(x))
     return tuple(out)
+
+
+@dataclass(frozen=True)
+class _Layout:
+    """Where a message keeps its stamp and frame: Foxglove messages at the top, ROS ones in a header."""
+
+    foxglove: bool
+    encoding: str
+
+    def stamp(self, obj: Any) -> int:
+        t = _field(obj, "timestamp") if self.foxglove else _field(_field(obj, "header"), "stamp")
+        sec, nsec = TIME_FIELDS[self.encoding]
+        return _int(t, sec, 0, MAX_SEC) * 1_000_000_000 + _int(t, nsec, 0, 999_999_999)
+
+    def frame(self, obj: Any) -> str:
+        return _str(obj if self.foxglove else _field(obj, "header"), "frame_id")
 
 
 def _image_bytes(obj: Any, encoding: str) -> bytes:
@@ -184,17 +242,15 @@ def _image_bytes(obj: Any, encoding: str) -> bytes:
     return bytes(data)
 
 
-def _parse(kind: str, encoding: str, obj: Any):
-    """One decoded message (a JSON object or a ROS 2 message) -> the normalised record(s)."""
-    if kind == "image":
-        stamp = _foxglove_time(obj) if encoding == "json" else _ros_time(obj)
-        frame = _str(obj, "frame_id") if encoding == "json" else _ros_frame(obj)
-        return ImageMessage(stamp, frame, _str(obj, "format"), _image_bytes(obj, encoding))
+def _parse(kind: str, at: _Layout, obj: Any):
+    """One decoded message (a JSON object, protobuf, ROS 1 or ROS 2 message) -> the normalised record(s)."""
+    if kind in CAMERA_KINDS:
+        return ImageMessage(at.stamp(obj), at.frame(obj), _str(obj, "format"), _image_bytes(obj, at.encoding))
     if kind == "pose_in_frame":
         pose = _field(obj, "pose")
         return PoseMessage(
-            _foxglove_time(obj),
-            _str(obj, "frame_id"),
+            at.stamp(obj),
+            at.frame(obj),
             None,
             _vec3(_field(pose, "position")),
             _quat(_field(pose, "orientation")),
@@ -210,8 +266,8 @@ def _parse(kind: str, encoding: str, obj: Any):
             twist = _field(_field(obj, "twist"), "twist")
             linear, angular = _vec3(_field(twist, "linear")), _vec3(_field(twist, "angular"))
         return PoseMessage(
-            _ros_time(obj),
-            _ros_frame(obj),
+            at.stamp(obj),
+            at.frame(obj),
             child,
             _vec3(_field(pose, "position")),
             _quat(_field(pose, "orientation")),
@@ -220,22 +276,20 @@ def _parse(kind: str, encoding: str, obj: Any):
         )
     if kind == "transform":
         return TransformMessage(
-            _foxglove_time(obj),
+            at.stamp(obj),
             _str(obj, "parent_frame_id"),
             _str(obj, "child_frame_id"),
             _vec3(_field(obj, "translation")),
             _quat(_field(obj, "rotation")),
         )
     if kind in ("transforms", "tf"):
-        items = _field(obj, "transforms")
-        if not isinstance(items, list):
-            raise _Bad("field 'transforms' must be a list")
+        items = _sequence(obj, "transforms")
         if kind == "transforms":
-            return [_parse("transform", encoding, t) for t in items]
+            return [_parse("transform", at, t) for t in items]
         return [
             TransformMessage(
-                _ros_time(t),
-                _ros_frame(t),
+                at.stamp(t),
+                at.frame(t),
                 _str(t, "child_frame_id"),
                 _vec3(_field(_field(t, "transform"), "translation")),
                 _quat(_field(_field(t, "transform"), "rotation")),
@@ -243,15 +297,37 @@ def _parse(kind: str, encoding: str, obj: Any):
             for t in items
         ]
     if kind in ("calibration", "camera_info"):
-        json_msg = kind == "calibration"
         return CalibrationMessage(
-            _foxglove_time(obj) if json_msg else _ros_time(obj),
-            _str(obj, "frame_id") if json_msg else _ros_frame(obj),
+            at.stamp(obj),
+            at.frame(obj),
             _int(obj, "width", 0, MAX_PIXELS),
             _int(obj, "height", 0, MAX_PIXELS),
-            _numbers(obj, "K" if json_msg else "k", 9),
+            _numbers(obj, "k" if at.encoding == "cdr" else "K", 9),  # ROS 2 lower-cased the matrices
         )
     raise _Bad(f"no parser for {kind}")
+
+
+class _NoDecoderPackage(Exception):
+    pass
+
+
+@lru_cache(maxsize=256)
+def _binary_decoder(encoding: str, name: str, schema_encoding: str, data: bytes) -> Callable[[bytes], Any]:
+    """The official decoder package's decoder for one schema, shared by every file that has it.
+
+    Cached on the schema's bytes: building it compiles the definition (ROS 1 even imports generated
+    code), which a corpus of many recordings of the same types should do once.
+    """
+    module_name, package = BINARY_DECODERS[encoding]
+    try:
+        module = importlib.import_module(module_name)
+    except ImportError:
+        raise _NoDecoderPackage(package) from None
+    schema = Schema(id=0, name=name, encoding=schema_encoding, data=data)
+    decoder = module.DecoderFactory().decoder_for(encoding, schema)
+    if decoder is None:
+        raise ValueError(f"{package} does not decode {encoding} with {schema_encoding}")
+    return decoder
 
 
 class ChannelDecoder:
@@ -269,7 +345,8 @@ class ChannelDecoder:
             raise DawnDataError(
                 path,
                 f"topic {channel.topic}: unsupported message encoding {encoding!r} with schema encoding "
-                f"{schema_encoding!r} (this reader decodes json with jsonschema and cdr with ros2msg)",
+                f"{schema_encoding!r} (this reader decodes json with jsonschema, protobuf with protobuf, "
+                "cdr with ros2msg and ros1 with ros1msg)",
             )
         if schema is None or schema_kind(schema.name) is None:
             name = "no schema" if schema is None else f"schema {schema.name!r}"
@@ -279,23 +356,32 @@ class ChannelDecoder:
         self.encoding = encoding
         self.kind = schema_kind(schema.name)
         self.schema_name = schema.name
-        self._cdr: Callable[[bytes], Any] | None = None
-        if encoding == "cdr":
+        self._layout = _Layout(schema.name.startswith("foxglove."), encoding)
+        if self.kind == "video" and not self._layout.foxglove:
+            raise DawnDataError(path, f"topic {channel.topic}: {schema.name} is not foxglove.CompressedVideo")
+        self._binary: Callable[[bytes], Any] | None = None
+        if encoding in BINARY_DECODERS:
             try:
-                self._cdr = Ros2DecoderFactory().decoder_for(encoding, schema)
-            except Exception as e:  # noqa: BLE001 - any failure to parse the definition is the file's fault
+                self._binary = _binary_decoder(encoding, schema.name, schema.encoding, bytes(schema.data))
+            except _NoDecoderPackage as e:
                 raise DawnDataError(
-                    path, f"topic {channel.topic}: message definition does not parse ({e})"
+                    path,
+                    f"topic {channel.topic}: {encoding} messages need the {e} package "
+                    "(pip install 'dawn-toolkit[mcap]')",
                 ) from None
+            except Exception as e:  # noqa: BLE001 - any failure to parse the definition is the file's fault
+                problem = f"message definition does not parse ({type(e).__name__}: {e})"
+                raise DawnDataError(path, f"topic {channel.topic}: {problem}") from None
 
     def __call__(self, data: bytes, log_time: int = 0):
         try:
-            if self._cdr is not None:
+            if self._binary is not None:
                 try:
-                    obj = self._cdr(data)
-                except Exception as e:  # noqa: BLE001 - the CDR decoder raises many types on bad bytes
+                    obj = self._binary(data)
+                except Exception as e:  # noqa: BLE001 - the binary decoders raise many types on bad bytes
                     raise _Bad(
-                        f"CDR payload does not decode as {self.schema_name} ({type(e).__name__}: {e})"
+                        f"{self.encoding} payload does not decode as {self.schema_name} "
+                        f"({type(e).__name__}: {e})"
                     ) from None
             else:
                 try:
@@ -304,7 +390,7 @@ class ChannelDecoder:
                     raise _Bad(f"payload is not JSON ({e})") from None
                 if not isinstance(obj, dict):
                     raise _Bad("JSON payload is not an object")
-            return _parse(self.kind, self.encoding, obj)
+            return _parse(self.kind, self._layout, obj)
         except _Bad as e:
             raise DawnDataError(
                 self.path, f"topic {self.topic}: message at log time {log_time}: {e}"

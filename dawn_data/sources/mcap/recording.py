@@ -17,6 +17,7 @@ from dawn_data.errors import DawnDataError, SkipLog
 from dawn_data.geometry import quaternion_xyzw_to_matrix, quaternion_xyzw_yaw, transform_matrix
 from dawn_data.sources.mcap.messages import (
     CALIBRATION_KINDS,
+    CAMERA_KINDS,
     ENCODINGS,
     POSE_KINDS,
     STATIC_KINDS,
@@ -28,6 +29,7 @@ from dawn_data.sources.mcap.messages import (
     schema_kind,
 )
 from dawn_data.sources.mcap.options import McapOptions
+from dawn_data.sources.mcap.video import VideoDecoder, VideoError, frame_info
 
 
 @contextmanager
@@ -94,6 +96,7 @@ class Recording:
     image_decoder: ChannelDecoder
     pose_topic: str
     image_log_times: list[int]  # (M,) MCAP log time of every image message, in read order
+    image_keyframes: np.ndarray | None  # (M,) bool: where video decoding may start; None for still images
     image_stamps: np.ndarray  # (M,) int64 ns: header stamps (or log times), per image message
     image_size: tuple[int, int]  # (W, H) of the first image
     image_frame: str
@@ -148,7 +151,9 @@ def scan_recording(path: Path, opts: McapOptions) -> Recording:
         total = sum(counts.values()) if counts is not None else None
         if not channels or total == 0:
             raise SkipLog(path.stem, "recording is empty (no messages)")
-        image_ch = _pick_topic(path, opts.image_topic, ("image",), "CompressedImage", channels, schemas)
+        image_ch = _pick_topic(
+            path, opts.image_topic, CAMERA_KINDS, "CompressedImage or CompressedVideo", channels, schemas
+        )
         what = "ego pose (PoseInFrame, PoseStamped, FrameTransform or Odometry)"
         pose_ch = _pick_topic(path, opts.pose_topic, POSE_KINDS, what, channels, schemas, exclude_static=True)
         decoders = {
@@ -180,6 +185,7 @@ def scan_recording(path: Path, opts: McapOptions) -> Recording:
 
         image_log_times: list[int] = []
         image_stamps: list[int] = []
+        keyframes: list[bool] | None = [] if decoders[image_ch.id].kind == "video" else None
         image_size = None
         image_frame = ""
         poses: list[PoseMessage] = []
@@ -198,14 +204,20 @@ def scan_recording(path: Path, opts: McapOptions) -> Recording:
                 image_log_times.append(message.log_time)
                 stamp = img.stamp_ns if opts.timestamp == "header" and img.stamp_ns > 0 else message.log_time
                 image_stamps.append(stamp)
-                if image_size is None:
+                if keyframes is not None:
+                    keyframes.append(_video_frame(path, channel.topic, img, message.log_time))
+                    if image_size is None and keyframes[-1]:
+                        rgb = _first_picture(path, channel.topic, img, message.log_time)
+                        image_size, image_frame = (rgb.shape[1], rgb.shape[0]), img.frame_id
+                elif image_size is None:
                     rgb = decode_image(img, path, channel.topic, message.log_time)
                     image_size, image_frame = (rgb.shape[1], rgb.shape[0]), img.frame_id
             elif channel.id == pose_ch.id:
                 msg = decode(message.data, message.log_time)
-                poses.append(msg.as_pose() if isinstance(msg, TransformMessage) else msg)
-                use_log = opts.timestamp == "log" or poses[-1].stamp_ns <= 0
-                pose_stamps.append(message.log_time if use_log else poses[-1].stamp_ns)
+                for p in msg if isinstance(msg, list) else [msg]:  # a /tf message holds several frames
+                    poses.append(p.as_pose() if isinstance(p, TransformMessage) else p)
+                    use_log = opts.timestamp == "log" or poses[-1].stamp_ns <= 0
+                    pose_stamps.append(message.log_time if use_log else poses[-1].stamp_ns)
             elif channel.id in calibration_ids:
                 calibrations.setdefault(channel.id, decode(message.data, message.log_time))
             else:
@@ -214,6 +226,8 @@ def scan_recording(path: Path, opts: McapOptions) -> Recording:
                     statics.setdefault(t.child, t)
     if not image_log_times:
         raise SkipLog(path.stem, f"no messages on the camera topic {image_ch.topic}")
+    if image_size is None:
+        raise SkipLog(path.stem, f"no keyframe on the video topic {image_ch.topic}")
     if not poses:
         raise SkipLog(path.stem, f"no messages on the pose topic {pose_ch.topic}")
 
@@ -254,6 +268,7 @@ def scan_recording(path: Path, opts: McapOptions) -> Recording:
         image_decoder=decoders[image_ch.id],
         pose_topic=pose_ch.topic,
         image_log_times=image_log_times,
+        image_keyframes=None if keyframes is None else np.array(keyframes, dtype=bool),
         image_stamps=np.array(image_stamps, dtype=np.int64),
         image_size=image_size,
         image_frame=image_frame,
@@ -266,6 +281,28 @@ def scan_recording(path: Path, opts: McapOptions) -> Recording:
         sensor2ego=sensor2ego,
         notes=notes,
     )
+
+
+def _video_frame(path: Path, topic: str, img, log_time: int) -> bool:
+    """Whether a CompressedVideo message is a keyframe; DawnDataError for what this reader cannot decode."""
+    try:
+        info = frame_info(img.format, img.data)
+    except VideoError as e:
+        raise DawnDataError(path, f"topic {topic}: video frame at log time {log_time} {e}") from None
+    if info.b_frame:
+        raise DawnDataError(
+            path,
+            f"topic {topic}: video frame at log time {log_time} is a B-frame; CompressedVideo streams "
+            "must have none (each frame decodable from the frames before it)",
+        )
+    return info.keyframe
+
+
+def _first_picture(path: Path, topic: str, img, log_time: int):
+    try:
+        return VideoDecoder().decode(img.data, 0)
+    except VideoError as e:
+        raise DawnDataError(path, f"topic {topic}: video frame at log time {log_time} {e}") from None
 
 
 def _select_base_frame(
@@ -320,19 +357,33 @@ class ImageStream:
 
     The converter asks for frames in time order, so one forward iterator over the topic (in file
     order, as the first pass read it) serves them all, decompressing each chunk once; asking for
-    an earlier image restarts it. The file stays open while loaders are alive and closes with them.
+    an earlier image restarts it. A video frame is decoded from the latest keyframe at or before
+    it: moving forward the decoder goes on from where it is (or jumps to a later keyframe), going
+    back restarts it. The file stays open while loaders are alive and closes with them.
     """
 
     def __init__(
-        self, path: Path, channel: Channel, decoder: ChannelDecoder, log_times: list[int], validate_crc: bool
+        self,
+        path: Path,
+        channel: Channel,
+        decoder: ChannelDecoder,
+        log_times: list[int],
+        validate_crc: bool,
+        keyframes: np.ndarray | None = None,
     ) -> None:
         self.path, self.decoder = path, decoder
         self.topic, self.channel_id = channel.topic, channel.id  # a topic may have several channels
         self.log_times = log_times  # (M,) per image message, in file order
         self.validate_crc = validate_crc
+        # (M,) ordinal of the latest keyframe at or before each video message, -1 before the first
+        self.gop_start = None
+        if keyframes is not None:
+            marks = np.where(keyframes, np.arange(len(keyframes)), -1)
+            self.gop_start = np.maximum.accumulate(marks) if len(marks) else marks
         self._file = None
         self._iter = None
         self._next = 0  # ordinal of the message the iterator yields next
+        self._video: VideoDecoder | None = None  # fed every message since its keyframe, up to _next
 
     def _restart(self) -> None:
         if self._file is None:
@@ -341,27 +392,62 @@ class ImageStream:
         reader = _message_reader(self._file, self.validate_crc)
         self._iter = reader.iter_messages(topics=[self.topic], log_time_order=False)
         self._next = 0
+        self._video = None
+
+    def _step(self):
+        """The channel's next message (the (_next - 1)-th after the call)."""
+        while True:
+            item = next(self._iter, None)
+            if item is None or self._next >= len(self.log_times):
+                problem = f"image {self._next} is gone; file changed?"
+                raise DawnDataError(self.path, f"topic {self.topic}: {problem}")
+            if item[1].id != self.channel_id:
+                continue
+            message = item[2]
+            if message.log_time != self.log_times[self._next]:
+                raise DawnDataError(self.path, f"topic {self.topic}: recording changed while reading")
+            self._next += 1
+            return message
 
     def read(self, ordinal: int) -> np.ndarray:
         """(H, W, 3) uint8 RGB of the `ordinal`-th image message of the topic."""
         with _reading(self.path):
+            if self.gop_start is not None:
+                return self._read_video(ordinal)
             if self._iter is None or ordinal < self._next:
                 self._restart()
             while True:
-                item = next(self._iter, None)
-                if item is None or self._next >= len(self.log_times):
-                    raise DawnDataError(
-                        self.path, f"topic {self.topic}: image {ordinal} is gone; file changed?"
-                    )
-                if item[1].id != self.channel_id:
-                    continue
-                message = item[2]
-                if message.log_time != self.log_times[self._next]:
-                    raise DawnDataError(self.path, f"topic {self.topic}: recording changed while reading")
-                self._next += 1
+                message = self._step()
                 if self._next - 1 == ordinal:
                     img = self.decoder(message.data, message.log_time)
                     return decode_image(img, self.path, self.topic, message.log_time)
+
+    def _read_video(self, ordinal: int) -> np.ndarray:
+        key = int(self.gop_start[ordinal])
+        if key < 0:
+            problem = f"video frame {ordinal} precedes the first keyframe"
+            raise DawnDataError(self.path, f"topic {self.topic}: {problem}")
+        if self._iter is None or ordinal < self._next or (self._video is None and key < self._next):
+            self._restart()
+        if key >= self._next:
+            self._video = None  # the frames before this keyframe are not needed
+        while True:
+            message = self._step()
+            at = self._next - 1
+            if self._video is None:
+                if at < key:
+                    continue
+                self._video = VideoDecoder()
+            img = self.decoder(message.data, message.log_time)
+            try:
+                rgb = self._video.decode(img.data, at)
+            except VideoError as e:
+                self._iter = self._video = None
+                raise DawnDataError(
+                    self.path, f"topic {self.topic}: video frame at log time {message.log_time} {e}"
+                ) from None
+            if at == ordinal:
+                return rgb
 
     def loader(self, ordinal: int, width: int, height: int) -> Callable[[], np.ndarray]:
         def load() -> np.ndarray:
