@@ -1,4 +1,4 @@
-"""The procedural world written as MCAP recordings: one `LOG.mcap` file per log, in two flavours.
+"""The procedural world written as MCAP recordings: one `LOG.mcap` file per log, in four flavours.
 
 `json`: Foxglove messages, JSON-encoded with jsonschema schemas (profile ""):
   /camera/front/compressed    foxglove.CompressedImage    (base64 JPEG, 10 Hz)
@@ -11,24 +11,39 @@ rosbag2 recording holds them:
   /camera/front/camera_info           sensor_msgs/msg/CameraInfo
   /odom                               nav_msgs/msg/Odometry  (pose in map, twist in base_link)
   /tf_static                          tf2_msgs/msg/TFMessage
+`protobuf`: Foxglove messages, protobuf-encoded with the compiled Foxglove schemas
+(foxglove-schemas-protobuf) by mcap-protobuf-support's writer (profile ""), as the Foxglove SDK
+records a camera as video and the ego as transforms:
+  /camera/front/video        foxglove.CompressedVideo    (H.264 Annex B, one frame a message, no
+                                                          B-frames, an IDR with SPS/PPS every 12)
+  /camera/front/calibration  foxglove.CameraCalibration
+  /tf                        foxglove.FrameTransforms    (odom -> base_link, 50 Hz)
+  /tf_static                 foxglove.FrameTransforms    (base_link -> camera_front, once)
+`ros1`: ROS 1 messages with their ros1msg definitions, written by mcap-ros1-support's writer
+(profile "ros1"), as `mcap convert` leaves a rosbag: the ros2 flavour's topics with the ROS 1
+types (headers with seq, CameraInfo's D/K/R/P).
 
 Timing is that of a real recording: every message carries the sensor's capture time in its
 header stamp and the recorder's receive time as MCAP log time (a few ms later for odometry,
 ~20 ms later for the camera). The camera is not synchronised with odometry (a 30 ms phase and
 +-10 ms jitter), and odometry comes up 100 ms after the camera, so the first image has no pose.
 The world is simulated at 100 Hz and every stamp falls on that grid, so each message shows the
-world exactly at its stamp. Logs alternate between the flavours (even index json, odd ros2).
+world exactly at its stamp. Logs cycle through the flavours (index 0 json, 1 ros2, 2 protobuf,
+3 ros1, 4 json, ...).
 The bytes are a pure function of the arguments.
 """
 
 from __future__ import annotations
 
 import base64
+import fractions
 import json
 from collections.abc import Callable
+from functools import cache
 from pathlib import Path
 from typing import Any
 
+import av
 import cv2
 import numpy as np
 from mcap.writer import CompressionType
@@ -42,7 +57,7 @@ from dawn_data.staging import staged_folder
 from dawn_data.synth import render
 from dawn_data.synth.world import SynthLog, simulate_log
 
-FLAVOURS = ("json", "ros2")
+FLAVOURS = ("json", "ros2", "protobuf", "ros1")
 SIM_HZ = 100.0  # world sampling rate: the time grid every message stamp falls on
 CAMERA_EVERY = 10  # sim steps between camera frames: 10 Hz
 CAMERA_PHASE = 3  # sim steps the camera fires after a pose sample
@@ -52,8 +67,10 @@ POSE_START = 10  # sim step of the first pose message (odometry starts after the
 IMAGE_SIZE = (640, 360)  # W x H
 HFOV_DEG = 70.0
 JPEG_QUALITY = 85
+VIDEO_KEYFRAME_EVERY = 12  # camera frames between IDR pictures (1.2 s at 10 Hz)
+VIDEO_CRF = 18
 CHUNK_SIZE = 512 * 1024
-MAP_FRAME, BASE_FRAME, CAMERA_FRAME = "map", "base_link", "camera_front"
+MAP_FRAME, ODOM_FRAME, BASE_FRAME, CAMERA_FRAME = "map", "odom", "base_link", "camera_front"
 TOPICS = {
     "json": {
         "image": "/camera/front/compressed",
@@ -67,7 +84,14 @@ TOPICS = {
         "pose": "/odom",
         "tf_static": "/tf_static",
     },
+    "protobuf": {
+        "image": "/camera/front/video",
+        "calibration": "/camera/front/calibration",
+        "pose": "/tf",
+        "tf_static": "/tf_static",
+    },
 }
+TOPICS["ros1"] = dict(TOPICS["ros2"])
 COMPRESSION = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4, "none": CompressionType.NONE}
 
 # ---------------------------------------------------------------------------------------------
@@ -240,8 +264,49 @@ ROS2_DEFINITIONS: dict[str, str] = {
     ),
 }
 
+# ROS 1 message definitions as rosbag stores them (`gendeps --cat`): no builtin_interfaces (time is
+# a primitive), headers with seq, no default values. Their MD5 sums are those of the ROS 1 packages.
+
+_HEADER_ROS1 = "MSG: std_msgs/Header\nuint32 seq\ntime stamp\nstring frame_id"
+_QUATERNION_ROS1 = "MSG: geometry_msgs/Quaternion\nfloat64 x\nfloat64 y\nfloat64 z\nfloat64 w"
+
+ROS1_DEFINITIONS: dict[str, str] = {
+    "sensor_msgs/CompressedImage": _definition("Header header\nstring format\nuint8[] data", _HEADER_ROS1),
+    "sensor_msgs/CameraInfo": _definition(
+        "Header header\nuint32 height\nuint32 width\nstring distortion_model\nfloat64[] D\n"
+        "float64[9]  K\nfloat64[9]  R\nfloat64[12] P\nuint32 binning_x\nuint32 binning_y\n"
+        "RegionOfInterest roi",
+        _HEADER_ROS1,
+        _ROI,
+    ),
+    "nav_msgs/Odometry": _definition(
+        "Header header\nstring child_frame_id\ngeometry_msgs/PoseWithCovariance pose\n"
+        "geometry_msgs/TwistWithCovariance twist",
+        _HEADER_ROS1,
+        _POSE_COV,
+        _POSE,
+        _POINT,
+        _QUATERNION_ROS1,
+        _TWIST_COV,
+        _TWIST,
+        _VECTOR3,
+    ),
+    "geometry_msgs/PoseStamped": _definition(
+        "Header header\nPose pose", _HEADER_ROS1, _POSE, _POINT, _QUATERNION_ROS1
+    ),
+    "tf2_msgs/TFMessage": _definition(
+        "geometry_msgs/TransformStamped[] transforms",
+        _TRANSFORM_STAMPED,
+        _HEADER_ROS1,
+        _TRANSFORM,
+        _VECTOR3,
+        _QUATERNION_ROS1,
+    ),
+}
+
 # ---------------------------------------------------------------------------------------------
-# Message builders: plain dicts, JSON-dumped for the json flavour, CDR-encoded for ros2
+# Message builders: plain dicts, JSON-dumped for the json flavour, CDR-encoded for ros2; the
+# protobuf and ros1 writers take them converted to their message objects (see the sinks)
 
 
 def _xyz(v) -> dict[str, float]:
@@ -372,6 +437,149 @@ def ros_tf_message(transforms: list[tuple[int, str, str, Any, Any]]) -> dict[str
     }
 
 
+def json_frame_transforms(transforms: list[tuple[int, str, str, Any, Any]]) -> dict[str, Any]:
+    """foxglove.FrameTransforms from (stamp_ns, parent, child, translation, rotation xyzw) tuples."""
+    return {"transforms": [json_frame_transform(*t) for t in transforms]}
+
+
+def foxglove_compressed_video(stamp_ns: int, frame_id: str, data: bytes, fmt: str = "h264") -> dict[str, Any]:
+    """foxglove.CompressedVideo, data as bytes (protobuf has a bytes field; JSON would base64 it)."""
+    return {"timestamp": foxglove_time(stamp_ns), "frame_id": frame_id, "data": bytes(data), "format": fmt}
+
+
+def ros1_fields(message: dict[str, Any], seq: int = 0) -> dict[str, Any]:
+    """A ROS 2 message dict (as the ros_* builders give) in its ROS 1 spelling: headers carry `seq`,
+    stamps are secs/nsecs, CameraInfo's matrices are upper-case (D, K, R, P)."""
+
+    def convert(value: Any) -> Any:
+        if isinstance(value, list):
+            return [convert(v) for v in value]
+        if not isinstance(value, dict):
+            return value
+        out = {}
+        if "stamp" in value and "frame_id" in value:
+            out["seq"] = seq
+        for key, v in value.items():
+            if key == "stamp":
+                out[key] = {"secs": v["sec"], "nsecs": v["nanosec"]}
+            else:
+                out[key.upper() if key in ("d", "k", "r", "p") else key] = convert(v)
+        return out
+
+    return convert(message)
+
+
+# ---------------------------------------------------------------------------------------------
+# Message objects of the official protobuf and ROS 1 writers
+
+
+def protobuf_message(type_name: str, fields: dict[str, Any]):
+    """A Foxglove message dict (as the json_* / foxglove_* builders give) as the compiled Foxglove
+    protobuf class (foxglove-schemas-protobuf): timestamps become google.protobuf.Timestamp,
+    base64 strings bytes."""
+    import importlib
+
+    name = type_name.removeprefix("foxglove.")
+    cls = getattr(importlib.import_module(f"foxglove_schemas_protobuf.{name}_pb2"), name)
+    message = cls()
+    _fill_protobuf(message, fields)
+    return message
+
+
+def _fill_protobuf(message, fields: dict[str, Any]) -> None:
+    for key, value in fields.items():
+        field = message.DESCRIPTOR.fields_by_name[key]
+        if field.message_type is None:
+            if isinstance(value, list):
+                getattr(message, key).extend(value)
+            elif field.type == field.TYPE_BYTES and isinstance(value, str):
+                setattr(message, key, base64.b64decode(value))
+            else:
+                setattr(message, key, value)
+        elif isinstance(value, list):
+            for item in value:
+                _fill_protobuf(getattr(message, key).add(), item)
+        elif field.message_type.full_name == "google.protobuf.Timestamp":
+            getattr(message, key).FromNanoseconds(value["sec"] * 1_000_000_000 + value["nsec"])
+        else:
+            getattr(message, key).SetInParent()  # present even where every value is the default
+            _fill_protobuf(getattr(message, key), value)
+
+
+@cache
+def _ros1_classes(type_name: str) -> dict[str, type]:
+    """genpy classes of a ROS 1 type and its dependencies, generated from its definition as
+    mcap-ros1-support's decoder generates them (the same genpy, ROS's own where installed)."""
+    try:
+        from genpy import dynamic  # a ROS 1 environment's genpy
+    except ImportError:
+        from mcap_ros1._vendor.genpy import dynamic
+
+    return dynamic.generate_dynamic(type_name, ROS1_DEFINITIONS[type_name])
+
+
+def ros1_message(type_name: str, fields: dict[str, Any]):
+    """A ROS 1 message dict (see ros1_fields) as the genpy message mcap-ros1-support's writer takes."""
+    try:
+        from genpy import Time
+    except ImportError:
+        from mcap_ros1._vendor.genpy import Time
+
+    classes = _ros1_classes(type_name)
+
+    def build(name: str, value: dict[str, Any]):
+        cls = classes[name]
+        kwargs = {}
+        for slot, slot_type in zip(cls.__slots__, cls._slot_types):
+            base, is_array = slot_type.split("[")[0], "[" in slot_type
+            v = value[slot]
+            if base == "time":
+                kwargs[slot] = Time(v["secs"], v["nsecs"])
+            elif base in classes:
+                kwargs[slot] = [build(base, x) for x in v] if is_array else build(base, v)
+            else:
+                kwargs[slot] = v
+        return cls(**kwargs)
+
+    return build(type_name, fields)
+
+
+class H264Stream:
+    """libx264 through PyAV, one Annex B access unit per frame as a live encoder sends it: no
+    B-frames or look-ahead (each frame is out before the next is captured), an IDR with its SPS and
+    PPS every VIDEO_KEYFRAME_EVERY frames. Deterministic: one thread, no scene-cut keyframes."""
+
+    def __init__(self, width: int, height: int, fps: float) -> None:
+        self._ctx = av.CodecContext.create("libx264", "w")
+        self._ctx.width, self._ctx.height, self._ctx.pix_fmt = width, height, "yuv420p"
+        self._ctx.time_base = fractions.Fraction(1, 1000)
+        self._ctx.framerate = fractions.Fraction(fps).limit_denominator(1000)
+        self._ctx.gop_size = VIDEO_KEYFRAME_EVERY
+        self._ctx.max_b_frames = 0
+        self._ctx.options = {
+            "preset": "veryfast",
+            "tune": "zerolatency",
+            "crf": str(VIDEO_CRF),
+            "threads": "1",
+            "x264-params": f"keyint={VIDEO_KEYFRAME_EVERY}:min-keyint={VIDEO_KEYFRAME_EVERY}:"
+            "scenecut=0:repeat-headers=1:bframes=0",
+        }
+        self._pts = 0
+
+    def encode(self, rgb: np.ndarray) -> bytes:
+        frame = av.VideoFrame.from_ndarray(np.ascontiguousarray(rgb), format="rgb24")
+        frame.pts = self._pts
+        self._pts += 100
+        packets = self._ctx.encode(frame)
+        if len(packets) != 1:
+            raise RuntimeError(f"H.264 encoder gave {len(packets)} packets for one frame")
+        return bytes(packets[0])
+
+    def close(self) -> None:
+        if self._ctx.encode(None):
+            raise RuntimeError("H.264 encoder held frames back")
+
+
 # ---------------------------------------------------------------------------------------------
 # Recording
 
@@ -410,17 +618,27 @@ def _jpeg(rgb: np.ndarray) -> bytes:
     return buf.tobytes()
 
 
-def _payload(log: SynthLog, flavour: str, cam: Camera, kind: str, stamp: int, arg) -> dict[str, Any]:
+def _payload(
+    log: SynthLog, flavour: str, cam: Camera, kind: str, stamp: int, arg, video: H264Stream | None = None
+) -> dict[str, Any]:
+    """The message of `kind` as a dict: Foxglove fields for json and protobuf, ROS 2 ones for ros2
+    and ros1 (the sinks turn them into each writer's message objects)."""
+    foxglove = flavour in ("json", "protobuf")
     if kind == "tf_static":
         t, q = arg
         if flavour == "json":
             return json_frame_transform(stamp, BASE_FRAME, CAMERA_FRAME, t, q)
+        if flavour == "protobuf":
+            return json_frame_transforms([(stamp, BASE_FRAME, CAMERA_FRAME, t, q)])
         return ros_tf_message([(stamp, BASE_FRAME, CAMERA_FRAME, t, q)])
     if kind == "calibration":
-        f = json_camera_calibration if flavour == "json" else ros_camera_info
+        f = json_camera_calibration if foxglove else ros_camera_info
         return f(stamp, CAMERA_FRAME, cam)
     if kind == "image":
-        data = _jpeg(render.render(log, arg, cam))
+        rgb = render.render(log, arg, cam)
+        if flavour == "protobuf":
+            return foxglove_compressed_video(stamp, CAMERA_FRAME, video.encode(rgb))
+        data = _jpeg(rgb)
         if flavour == "json":
             return json_compressed_image(stamp, CAMERA_FRAME, data, "jpeg")
         # the format string compressed_image_transport writes for a JPEG of a colour image
@@ -429,6 +647,8 @@ def _payload(log: SynthLog, flavour: str, cam: Camera, kind: str, stamp: int, ar
     q = yaw_to_quaternion_xyzw(yaw)
     if flavour == "json":
         return json_pose_in_frame(stamp, MAP_FRAME, (x, y, z), q)
+    if flavour == "protobuf":  # the odometry frame is the world frame of this simulation
+        return json_frame_transforms([(stamp, ODOM_FRAME, BASE_FRAME, (x, y, z), q)])
     return ros_odometry(stamp, MAP_FRAME, BASE_FRAME, (x, y, z), q, (vx, vy, 0.0), (0.0, 0.0, yaw_rate))
 
 
@@ -444,9 +664,19 @@ _ROS2_TYPES = {
     "pose": "nav_msgs/msg/Odometry",
     "tf_static": "tf2_msgs/msg/TFMessage",
 }
+_PROTOBUF_TYPES = {
+    "image": "foxglove.CompressedVideo",
+    "calibration": "foxglove.CameraCalibration",
+    "pose": "foxglove.FrameTransforms",
+    "tf_static": "foxglove.FrameTransforms",
+}
+_ROS1_TYPES = {kind: name.replace("/msg/", "/") for kind, name in _ROS2_TYPES.items()}
+TYPES = {"json": _JSON_TYPES, "ros2": _ROS2_TYPES, "protobuf": _PROTOBUF_TYPES, "ros1": _ROS1_TYPES}
+
+Sink = tuple[Callable[..., None], Callable[[], None]]
 
 
-def _json_sink(f, compression: CompressionType) -> tuple[Callable[..., None], Callable[[], None]]:
+def _json_sink(f, compression: CompressionType) -> Sink:
     writer = McapWriter(f, chunk_size=CHUNK_SIZE, compression=compression)
     writer.start(profile="", library=f"dawn-data {__version__}")
     channels = {}
@@ -462,7 +692,7 @@ def _json_sink(f, compression: CompressionType) -> tuple[Callable[..., None], Ca
     return write, writer.finish
 
 
-def _ros2_sink(f, compression: CompressionType) -> tuple[Callable[..., None], Callable[[], None]]:
+def _ros2_sink(f, compression: CompressionType) -> Sink:
     writer = Ros2Writer(f, chunk_size=CHUNK_SIZE, compression=compression)
     schemas = {
         kind: writer.register_msgdef(name, ROS2_DEFINITIONS[name]) for kind, name in _ROS2_TYPES.items()
@@ -472,6 +702,33 @@ def _ros2_sink(f, compression: CompressionType) -> tuple[Callable[..., None], Ca
         writer.write_message(TOPICS["ros2"][kind], schemas[kind], payload, log_time, publish_time, sequence)
 
     return write, writer.finish
+
+
+def _protobuf_sink(f, compression: CompressionType) -> Sink:
+    from mcap_protobuf.writer import Writer as ProtobufWriter
+
+    writer = ProtobufWriter(f, chunk_size=CHUNK_SIZE, compression=compression)
+
+    def write(kind: str, payload: dict, log_time: int, publish_time: int, sequence: int) -> None:
+        message = protobuf_message(_PROTOBUF_TYPES[kind], payload)
+        writer.write_message(TOPICS["protobuf"][kind], message, log_time, publish_time, sequence)
+
+    return write, writer.finish
+
+
+def _ros1_sink(f, compression: CompressionType) -> Sink:
+    from mcap_ros1.writer import Writer as Ros1Writer
+
+    writer = Ros1Writer(f, chunk_size=CHUNK_SIZE, compression=compression)
+
+    def write(kind: str, payload: dict, log_time: int, publish_time: int, sequence: int) -> None:
+        message = ros1_message(_ROS1_TYPES[kind], ros1_fields(payload, sequence))
+        writer.write_message(TOPICS["ros1"][kind], message, log_time, publish_time, sequence)
+
+    return write, writer.finish
+
+
+_SINKS = {"json": _json_sink, "ros2": _ros2_sink, "protobuf": _protobuf_sink, "ros1": _ros1_sink}
 
 
 def write_recording(
@@ -489,15 +746,17 @@ def write_recording(
     cam = render.front_camera(*image_size, hfov_deg=HFOV_DEG)
     rng = np.random.default_rng([0x3CA9, log.seed, log.index])
     sequence: dict[str, int] = {}
+    video = H264Stream(*image_size, fps=SIM_HZ / CAMERA_EVERY) if flavour == "protobuf" else None
     with open(path, "wb") as f:
-        sink = _json_sink if flavour == "json" else _ros2_sink
-        write, finish = sink(f, COMPRESSION[compression])
+        write, finish = _SINKS[flavour](f, COMPRESSION[compression])
         for log_time, _, kind, stamp, arg in _messages(log, cam, rng):
             seq = sequence.get(kind, 0)
             sequence[kind] = seq + 1
             # publish time: when the driver sent it, between capture and receipt
             publish = stamp + (log_time - stamp) // 2
-            write(kind, _payload(log, flavour, cam, kind, stamp, arg), log_time, publish, seq)
+            write(kind, _payload(log, flavour, cam, kind, stamp, arg, video), log_time, publish, seq)
+        if video is not None:
+            video.close()
         finish()
 
 
@@ -513,8 +772,8 @@ def write(
 ) -> None:
     """Write `logs` simulated logs of `seconds` each as `out/<log>.mcap`.
 
-    `flavour` None alternates json (even log index) and ros2 (odd); "json" or "ros2" writes all
-    logs in one flavour. The corpus is built in a temporary sibling folder and renamed into
+    `flavour` None cycles through FLAVOURS by log index (json, ros2, protobuf, ros1); one of them
+    writes all logs in that flavour. The corpus is built in a temporary sibling folder and renamed into
     place, replacing any previous `out`, so a failure leaves nothing half-written behind.
     """
     if flavour is not None and flavour not in FLAVOURS:
@@ -523,5 +782,5 @@ def write(
     with staged_folder(out) as tmp:
         for index in range(logs):
             log = simulate_log(seed, index, seconds, hz=SIM_HZ)
-            kind = flavour or FLAVOURS[index % 2]
+            kind = flavour or FLAVOURS[index % len(FLAVOURS)]
             write_recording(tmp / f"{log.name}.mcap", log, kind, image_size, compression)
