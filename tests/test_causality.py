@@ -94,7 +94,7 @@ def corpora(tmp_path_factory) -> dict[str, Path]:
     out["covla"] = base / "covla"
     get_writer("drivingdojo")(base / "drivingdojo", logs=1, seconds=SECONDS, seed=0, image_size=(160, 96))
     out["drivingdojo"] = base / "drivingdojo"
-    for flavour in ("json", "ros2"):
+    for flavour in ("json", "ros2", "protobuf", "ros1"):
         get_writer("mcap")(
             base / f"mcap-{flavour}", logs=1, seconds=SECONDS, seed=0, flavour=flavour, image_size=(96, 54)
         )
@@ -131,6 +131,9 @@ CASES = [
     ("mcap-json", "mcap", {}),
     ("mcap-ros2", "mcap", {}),
     ("mcap-ros2", "mcap", {"velocity": "poses"}),
+    ("mcap-protobuf", "mcap", {}),
+    ("mcap-ros1", "mcap", {}),
+    ("mcap-ros1", "mcap", {"velocity": "poses"}),
 ]
 
 
@@ -151,3 +154,17 @@ def test_a_log_cut_after_frame_k_converts_to_the_same_first_rows(corpora, tmp_pa
         if problem:
             failures.append(f"cut after frame {k}: {problem}")
     assert not failures, "\n".join(failures)
+
+
+def test_an_mcap_video_frame_decodes_from_its_past_only(corpora, tmp_path):
+    """H.264 frames decode from their keyframe forwards: the cut recording gives the same pixels."""
+    root = corpora["mcap-protobuf"]
+    log = get_source("mcap")(root).list_logs()[0]
+    full = get_source("mcap")(root).read_log(log).frames
+    # camera frame 12, the second keyframe, is frame 11 here (the first image has no pose before it)
+    for k in (3, 10, 11, 12, len(full) - 2):
+        cut_root = source_cuts.cut_mcap(root, tmp_path / f"cut-{k}", log, full[k].timestamp_us)
+        cut = get_source("mcap")(cut_root).read_log(log).frames
+        assert len(cut) == k + 1
+        for j in sorted({0, max(k - 1, 0), k}):
+            assert np.array_equal(cut[j].image(), full[j].image()), (k, j)

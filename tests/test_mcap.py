@@ -12,17 +12,16 @@ import cv2
 import numpy as np
 import polars as pl
 import pytest
-from hypothesis import HealthCheck, given, settings
+from hypothesis import given
 from hypothesis import strategies as st
 from mcap.reader import make_reader
 from mcap.records import Channel, Chunk, Schema
 from mcap.stream_reader import StreamReader
 from mcap.writer import IndexType
 from mcap.writer import Writer as McapWriter
-from mcap_ros2._dynamic import serialize_dynamic  # the encoder behind mcap_ros2.writer.Writer
 from mcap_ros2.decoder import DecoderFactory
 
-from dawn_data.convert import ConvertOptions, convert
+from dawn_data.convert import convert
 from dawn_data.dataset import Dataset
 from dawn_data.errors import DawnDataError, SkipLog
 from dawn_data.geometry import yaw_to_quaternion_xyzw
@@ -43,10 +42,24 @@ from dawn_data.synth import render
 from dawn_data.synth.world import simulate_log
 from dawn_data.validate import validate
 from dawn_data.windows import build_index
+from tests.mcap_fixtures import (
+    OUT,
+    PROPS,
+    T0_NS,
+    channel_types,
+    frame_ids,
+    quats,
+    reals,
+    ros_codec,
+    ros_stamps,
+    stamps,
+    vec3,
+)
+from tests.mcap_fixtures import jpeg as _jpeg
+from tests.mcap_fixtures import ms as _ms
+from tests.mcap_fixtures import unit as _unit
 
 SIZE = (256, 144)
-OUT = ConvertOptions(width=256, height=128)
-T0_NS = 1_600_000_000 * 10**9
 
 
 def _world(index: int, seconds: float = 20.0):
@@ -55,9 +68,9 @@ def _world(index: int, seconds: float = 20.0):
 
 @pytest.fixture(scope="module")
 def corpus(tmp_path_factory):
-    """Two 20 s logs: synth-0000-0000 in the json flavour, synth-0000-0001 in ros2."""
+    """Four 20 s logs, one per flavour: synth-0000-0000 json, 0001 ros2, 0002 protobuf, 0003 ros1."""
     src = tmp_path_factory.mktemp("mcap") / "src"
-    fmt.write(src, logs=2, seconds=20.0, seed=0, image_size=SIZE)
+    fmt.write(src, logs=4, seconds=20.0, seed=0, image_size=SIZE)
     return src
 
 
@@ -86,12 +99,6 @@ def _decoded(path, topic):
         if reader.get_header().profile == "ros2":
             return [(m.message, m.decoded_message) for m in reader.iter_decoded_messages(topics=[topic])]
         return [(m, json.loads(m.data)) for _, _, m in reader.iter_messages(topics=[topic])]
-
-
-def _jpeg(value: int = 90, w: int = 32, h: int = 16) -> bytes:
-    img = np.full((h, w, 3), value, np.uint8)
-    img[:, : w // 2, 2] = 255 - value
-    return cv2.imencode(".jpg", img)[1].tobytes()
 
 
 def _json_mcap(path, streams: dict[str, tuple[str, list[tuple[int, dict]]]], order: list[str] | None = None):
@@ -130,10 +137,6 @@ def _images(t_ns: list[int]) -> list[tuple[int, dict]]:
     return [(t, fmt.json_compressed_image(t, "cam", _jpeg(40 + 10 * k))) for k, t in enumerate(t_ns)]
 
 
-def _ms(*ms: float) -> list[int]:
-    return [T0_NS + int(round(m * 1e6)) for m in ms]
-
-
 # ---------------------------------------------------------------------------------------------
 # The writer
 
@@ -151,14 +154,7 @@ def test_writer_produces_both_flavours_in_the_real_format(tmp_path):
         path = src / name
         header, summary = _summary(path)
         assert header.profile == profile
-        got = {
-            c.topic: (
-                summary.schemas[c.schema_id].name,
-                c.message_encoding,
-                summary.schemas[c.schema_id].encoding,
-            )
-            for c in summary.channels.values()
-        }
+        got = channel_types(summary)
         assert got == {topics[k]: (types[k], enc, schema_enc) for k in topics}
         counts = {summary.channels[i].topic: n for i, n in summary.statistics.channel_message_counts.items()}
         # camera at 10 Hz from 30 ms; odometry at 50 Hz from 100 ms; one static transform
@@ -224,14 +220,16 @@ def test_writer_produces_both_flavours_in_the_real_format(tmp_path):
 def test_writer_is_deterministic_and_atomic(tmp_path):
     a, b, c = tmp_path / "a", tmp_path / "b", tmp_path / "c"
     for out, seed in ((a, 3), (b, 3), (c, 4)):
-        fmt.write(out, logs=2, seconds=1.0, seed=seed, image_size=(64, 36))
+        fmt.write(out, logs=4, seconds=1.0, seed=seed, image_size=(64, 36))  # every flavour
     names = sorted(p.name for p in a.iterdir())
     assert names == sorted(p.name for p in b.iterdir())
     assert all((a / n).read_bytes() == (b / n).read_bytes() for n in names)
-    assert all((a / n).read_bytes() != (c / n.replace("0003", "0004")).read_bytes() for n in names)
+    assert all(
+        (a / n).read_bytes() != (c / n.replace("synth-0003", "synth-0004")).read_bytes() for n in names
+    )
     # a failing write leaves the previous corpus untouched and no temporary folder behind
     with pytest.raises(ValueError):
-        fmt.write(a, logs=1, seconds=1.0, flavour="ros1")
+        fmt.write(a, logs=1, seconds=1.0, flavour="ros3")
     with pytest.raises(ValueError):
         fmt.write(a, logs=1, seconds=1.0, image_size=(64, 36), compression="brotli")
     assert sorted(p.name for p in a.iterdir()) == names
@@ -244,14 +242,14 @@ def test_writer_is_deterministic_and_atomic(tmp_path):
 
 def test_synth_convert_index_validate_round_trip(dataset):
     out, summary = dataset
-    assert summary.logs == 2 and summary.skipped == {} and summary.gaps == 0
+    assert summary.logs == 4 and summary.skipped == {} and summary.gaps == 0
     ds = Dataset(out)
-    assert ds.log_ids == ["synth-0000-0000", "synth-0000-0001"]
+    assert ds.log_ids == [f"synth-0000-000{i}" for i in range(4)]
     build_index(ds, history=4, future=12, stride=1)
     assert validate(out) == []
     # 10 Hz camera minus the one image before odometry starts -> 2 Hz over 20 s
-    assert ds.logs["num_frames"].to_list() == [40, 40]
-    assert len(ds.windows(4, 12, 1)) == 2 * (40 - 4 - 12 + 1)
+    assert ds.logs["num_frames"].to_list() == [40] * 4
+    assert len(ds.windows(4, 12, 1)) == 4 * (40 - 4 - 12 + 1)
     for row in ds.logs.iter_rows(named=True):
         assert row["source"] == "mcap" and row["split"] == "train" and row["resample_gaps"] == 0
         assert (
@@ -262,7 +260,10 @@ def test_synth_convert_index_validate_round_trip(dataset):
     frames = ds.frames()
     for col in ("agents", "driving_command", "caption"):
         assert frames[col].null_count() == len(frames)
-    assert frames["source_token"][0].startswith("/camera/front/compressed@")
+    first = frames.group_by("log_id", maintain_order=True).first()["source_token"].to_list()
+    assert [t.split("@")[0] for t in first] == [fmt.TOPICS[f]["image"] for f in fmt.FLAVOURS]
+    described = ds.logs["description"].to_list()
+    assert "ego pose /tf" in described[2] and "ego pose /odom" in described[3]
 
 
 def test_ego_poses_match_ground_truth_over_20s(dataset):
@@ -282,11 +283,11 @@ def test_ego_poses_match_ground_truth_over_20s(dataset):
         assert err.max() < 0.05
         assert np.abs(yaw_err).max() < 1e-3
         assert np.abs(fr["ego_z"].to_numpy()).max() < 1e-9
-        # json: causal derivatives of the 50 Hz poses (the first frame's pose is the stream's second:
-        # a velocity, no acceleration yet); ros2: the odometry twist. Both are those of the latest
-        # pose before the image (10-30 ms earlier), dead-reckoned to it.
+        # json, protobuf: causal derivatives of the 50 Hz poses (the first frame's pose is the
+        # stream's second: a velocity, no acceleration yet); ros2, ros1: the odometry twist. All are
+        # those of the latest pose before the image (10-30 ms earlier), dead-reckoned to it.
         tol = {"ego_vx": 0.01, "ego_vy": 0.01, "ego_yaw_rate": 1e-3, "ego_ax": 0.5, "ego_ay": 0.1}
-        if index == 1:
+        if fmt.FLAVOURS[index] in ("ros2", "ros1"):
             tol.update(ego_vx=2e-3, ego_vy=2e-3, ego_ax=0.1, ego_ay=0.05)
         else:
             assert fr["ego_ax"][0] is None and fr["ego_ax"].null_count() == 1
@@ -316,8 +317,9 @@ def test_camera_calibration_extrinsics_and_pixels(dataset):
             assert np.abs(got - expect[..., ::-1]).mean() > 3 * err  # RGB, not BGR
 
 
-def test_images_load_in_any_order(corpus):
-    rec = McapSource(corpus).read_log("synth-0000-0001")
+@pytest.mark.parametrize("log", ["synth-0000-0001", "synth-0000-0002"], ids=["jpeg", "h264"])
+def test_images_load_in_any_order(corpus, log):
+    rec = McapSource(corpus).read_log(log)
     frames = rec.frames
     forward = [frames[k].image() for k in (0, 7, 150)]
     backward = [frames[k].image() for k in (150, 7, 0)][::-1]
@@ -660,32 +662,8 @@ def _json_decoder(name: str) -> ChannelDecoder:
     )
 
 
-_CDR: dict[str, tuple] = {}
-
-
 def _cdr(name: str, message: dict) -> tuple[ChannelDecoder, bytes]:
-    """One ROS 2 message CDR-encoded as mcap_ros2.writer.Writer encodes it; the reader's decoder for it."""
-    if name not in _CDR:
-        text = fmt.ROS2_DEFINITIONS[name]
-        schema = Schema(id=1, name=name, encoding="ros2msg", data=text.encode())
-        channel = Channel(id=1, topic="/t", message_encoding="cdr", schema_id=1, metadata={})
-        _CDR[name] = ChannelDecoder(Path("rec.mcap"), channel, schema), serialize_dynamic(name, text)[name]
-    decoder, encode = _CDR[name]
-    return decoder, encode(message)
-
-
-stamps = st.integers(0, (2**32 - 1) * 10**9 + 999_999_999)  # foxglove: uint32 seconds
-ros_stamps = st.integers(0, (2**31 - 1) * 10**9 + 999_999_999)  # ROS 2: int32 seconds
-reals = st.floats(-1e7, 1e7, allow_nan=False, allow_infinity=False)
-vec3 = st.tuples(reals, reals, reals)
-quats = st.tuples(*[st.floats(-1, 1)] * 4).filter(lambda q: math.sqrt(sum(v * v for v in q)) > 1e-3)
-frame_ids = st.text(max_size=16)
-PROPS = settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.too_slow])
-
-
-def _unit(q):
-    n = math.sqrt(sum(v * v for v in q))
-    return tuple(v / n for v in q)
+    return ros_codec("cdr", name, message)
 
 
 @PROPS
@@ -729,26 +707,32 @@ def test_json_and_ros_calibration_round_trip(stamp, w, h, k):
     assert decoder(data) == expect
 
 
+@pytest.mark.parametrize("encoding", ["cdr", "ros1"])
 @PROPS
 @given(stamp=ros_stamps, frame=frame_ids, p=vec3, q=quats, lin=vec3, ang=vec3)
-def test_ros_pose_messages_round_trip(stamp, frame, p, q, lin, ang):
-    decoder, data = _cdr("nav_msgs/msg/Odometry", fmt.ros_odometry(stamp, frame, "base_link", p, q, lin, ang))
+def test_ros_pose_messages_round_trip(encoding, stamp, frame, p, q, lin, ang):
+    odometry = fmt.ros_odometry(stamp, frame, "base_link", p, q, lin, ang)
+    decoder, data = ros_codec(encoding, "nav_msgs/msg/Odometry", odometry, seq=7)
     got = decoder(data)
     assert (got.stamp_ns, got.frame_id, got.child_frame_id, got.position) == (stamp, frame, "base_link", p)
     assert (got.linear, got.angular) == (lin, ang) and got.orientation == pytest.approx(_unit(q))
-    decoder, data = _cdr("geometry_msgs/msg/PoseStamped", fmt.ros_pose_stamped(stamp, frame, p, q))
+    pose = fmt.ros_pose_stamped(stamp, frame, p, q)
+    decoder, data = ros_codec(encoding, "geometry_msgs/msg/PoseStamped", pose)
     got = decoder(data)
     assert isinstance(got, PoseMessage) and (got.stamp_ns, got.position, got.linear) == (stamp, p, None)
-    decoder, data = _cdr("tf2_msgs/msg/TFMessage", fmt.ros_tf_message([(stamp, frame, "c", p, q)] * 2))
-    assert [(t.parent, t.child, t.translation) for t in decoder(data)] == [(frame, "c", p)] * 2
+    tf = fmt.ros_tf_message([(stamp, frame, "c", p, q)] * 2)
+    decoder, data = ros_codec(encoding, "tf2_msgs/msg/TFMessage", tf)
+    assert [(t.stamp_ns, t.parent, t.child, t.translation) for t in decoder(data)] == [
+        (stamp, frame, "c", p)
+    ] * 2
 
 
+@pytest.mark.parametrize("encoding", ["cdr", "ros1"])
 @PROPS
 @given(stamp=ros_stamps, frame=frame_ids, data=st.binary(max_size=64), fmt_=st.text(max_size=12))
-def test_ros_image_round_trip(stamp, frame, data, fmt_):
-    decoder, payload = _cdr(
-        "sensor_msgs/msg/CompressedImage", fmt.ros_compressed_image(stamp, frame, data, fmt_)
-    )
+def test_ros_image_round_trip(encoding, stamp, frame, data, fmt_):
+    image = fmt.ros_compressed_image(stamp, frame, data, fmt_)
+    decoder, payload = ros_codec(encoding, "sensor_msgs/msg/CompressedImage", image)
     assert decoder(payload) == ImageMessage(stamp, frame, fmt_, data)
 
 

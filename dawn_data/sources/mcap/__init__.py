@@ -1,21 +1,29 @@
 """MCAP recordings: one `.mcap` file per log, anywhere under the root.
 
-Message encodings read: JSON with jsonschema schemas (Foxglove messages) and CDR with ros2msg
-definitions (ROS 2, decoded by mcap-ros2-support). Topics:
+Message encodings read, each through its official decoder package: Foxglove messages as JSON with
+jsonschema schemas, or as protobuf with FileDescriptorSet schemas (mcap-protobuf-support, as the
+Foxglove SDK writes them); ROS 2 as CDR with ros2msg definitions (mcap-ros2-support); ROS 1 with
+ros1msg definitions (mcap-ros1-support, as `mcap convert` leaves a rosbag). ROS type names are
+matched with and without `/msg/`. Topics:
 
 - camera: `image_topic`, default the first topic (by channel id) whose schema is a
-  CompressedImage (foxglove.CompressedImage, sensor_msgs/msg/CompressedImage); one frame per
-  image message.
-- ego pose: `pose_topic`, default the first foxglove.PoseInFrame, geometry_msgs/msg/PoseStamped,
-  geometry_msgs/msg/PoseWithCovarianceStamped or nav_msgs/msg/Odometry topic, else the first
-  foxglove.FrameTransform topic that is not a static-transform topic (`*tf_static`). Transform
-  topics may carry several child frames: `base_frame` picks one (default: the only one, or
-  base_link).
+  CompressedImage (foxglove.CompressedImage, sensor_msgs/CompressedImage: JPEG, PNG or WebP),
+  else the first foxglove.CompressedVideo (H.264, decoded with PyAV); one frame per message.
+  A video frame is decoded from the latest keyframe (an IDR picture with its SPS and PPS) at or
+  before it, feeding the messages in order, one picture out per message: nothing after it is
+  read. Frames before the first keyframe are dropped (counted in the description); B-frames
+  (which the schema forbids) and other codecs are refused.
+- ego pose: `pose_topic`, default the first foxglove.PoseInFrame, geometry_msgs/PoseStamped,
+  geometry_msgs/PoseWithCovarianceStamped or nav_msgs/Odometry topic, else the first
+  foxglove.FrameTransform, foxglove.FrameTransforms or tf2_msgs/TFMessage topic that is not a
+  static-transform topic (`*tf_static`), such as /tf. Transform topics may carry several child
+  frames: `base_frame` picks one (default: the only one, or base_link); its poses are those in its
+  parent frame (for /tf's map -> odom -> base_link: base_link in odom; transforms are not chained).
 - calibration: `calibration_topic`, default the first foxglove.CameraCalibration /
-  sensor_msgs/msg/CameraInfo topic whose frame_id is the image's; K comes from its first message.
+  sensor_msgs/CameraInfo topic whose frame_id is the image's; K comes from its first message.
   Without one the intrinsics are unknown (NaN), never guessed.
 - extrinsics: the static transforms (`*tf_static` topics: foxglove.FrameTransform(s),
-  tf2_msgs/msg/TFMessage) chained from the image's frame up to the base frame; NaN where the
+  tf2_msgs/TFMessage) chained from the image's frame up to the base frame; NaN where the
   chain does not reach it. ROS optical frames (x right, y down, z forward) are the unified
   camera axes, so the chained transform is `sensor2ego` as it stands.
 
@@ -30,19 +38,22 @@ the ego-frame components of the global acceleration. Images without a recent pos
 dropped; the count is in the log's description. Agents, driving command and caption: None.
 
 Package layout: `options` (the reader's options), `messages` (decoding each message encoding
-into normalised records), `recording` (the first pass over a file, topics, transforms, the lazy
-image stream), `ego` (the ego state at each image) and `source` (the Source itself).
+into normalised records), `video` (H.264 keyframes and decoding), `recording` (the first pass over
+a file, topics, transforms, the lazy image stream), `ego` (the ego state at each image) and
+`source` (the Source itself).
 
 Memory: the first pass decodes every camera and pose message but keeps only stamps and poses
-(plus the first image, for its size). Pixels are read again lazily: the frames share one
+(plus the first image, or first keyframe, for its size). Pixels are read again lazily: the frames share one
 sequential reader over the camera topic, in file order, which holds at most the messages of the
 chunk being read (mcap decompresses one chunk at a time). Recordings without a summary section
 (no chunk index) are streamed the same way, with the same CRC checks.
 
 Bad input: a truncated file, a CRC mismatch or undecodable chunk, an unknown message or schema
-encoding on a chosen topic, a malformed message, or a topic option naming no topic of the
-recording raise DawnDataError naming the file (and topic); a recording with no messages, or with
-no image that has a pose before it, is skipped (SkipLog).
+encoding on a chosen topic, a message definition that does not parse, a malformed message (a
+missing field, a payload the decoder refuses, a damaged or unsupported video frame), or a topic
+option naming no topic of the recording raise DawnDataError naming the file (and topic); a
+recording with no messages, with no image that has a pose before it, or a video without a
+keyframe, is skipped (SkipLog).
 
 Options (strings from the command line are parsed): image_topic, pose_topic, calibration_topic,
 base_frame, validate_crc (default true: chunk CRCs are checked on every read), timestamp

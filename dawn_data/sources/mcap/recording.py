@@ -186,6 +186,7 @@ def scan_recording(path: Path, opts: McapOptions) -> Recording:
         image_log_times: list[int] = []
         image_stamps: list[int] = []
         keyframes: list[bool] | None = [] if decoders[image_ch.id].kind == "video" else None
+        first_key = None
         image_size = None
         image_frame = ""
         poses: list[PoseMessage] = []
@@ -206,9 +207,8 @@ def scan_recording(path: Path, opts: McapOptions) -> Recording:
                 image_stamps.append(stamp)
                 if keyframes is not None:
                     keyframes.append(_video_frame(path, channel.topic, img, message.log_time))
-                    if image_size is None and keyframes[-1]:
-                        rgb = _first_picture(path, channel.topic, img, message.log_time)
-                        image_size, image_frame = (rgb.shape[1], rgb.shape[0]), img.frame_id
+                    if first_key is None and keyframes[-1]:
+                        first_key = (img, message.log_time)  # decoded once every frame is known decodable
                 elif image_size is None:
                     rgb = decode_image(img, path, channel.topic, message.log_time)
                     image_size, image_frame = (rgb.shape[1], rgb.shape[0]), img.frame_id
@@ -226,6 +226,9 @@ def scan_recording(path: Path, opts: McapOptions) -> Recording:
                     statics.setdefault(t.child, t)
     if not image_log_times:
         raise SkipLog(path.stem, f"no messages on the camera topic {image_ch.topic}")
+    if first_key is not None:
+        rgb = _first_picture(path, image_ch.topic, *first_key)
+        image_size, image_frame = (rgb.shape[1], rgb.shape[0]), first_key[0].frame_id
     if image_size is None:
         raise SkipLog(path.stem, f"no keyframe on the video topic {image_ch.topic}")
     if not poses:
