@@ -14,6 +14,8 @@ from typing import Any
 
 import pyarrow as pa
 
+from dawn_data.resources import shipped_dir
+
 SCHEMA_VERSION = 1
 
 _PRIMITIVES = {
@@ -30,9 +32,13 @@ _PRIMITIVES = {
 
 
 def schemas_dir() -> Path:
-    """The schemas/ folder: $DAWN_SCHEMAS, else the one beside the package (source checkout)."""
+    """The schemas/ folder: $DAWN_SCHEMAS, else the one shipped with the package (`dawn_data.resources`)."""
     env = os.environ.get("DAWN_SCHEMAS")
-    return Path(env) if env else Path(__file__).resolve().parent.parent / "schemas"
+    if env:
+        return Path(env)
+    import dawn_data
+
+    return shipped_dir(dawn_data.__file__, "schemas")
 
 
 @cache

@@ -1,3 +1,5 @@
 """DAWN model: encoder, resampler, world predictor, action denoiser, training and evaluation."""
 
-__version__ = "0.1.0"
+from dawn_data import __version__  # one version for both packages
+
+__all__ = ["__version__"]

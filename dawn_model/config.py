@@ -316,8 +316,11 @@ _DERIVED: dict[tuple[str, str], typing.Callable[[DataConfig], Any]] = {
 
 
 def load_pipeline(path: str | Path) -> PipelineConfig:
-    """Read and validate a pipeline TOML file; any problem raises ``DawnDataError(path, ...)``."""
-    path = Path(path)
+    """Read and validate a pipeline TOML file (or a shipped one by name, e.g. ``paper_navsim``); any problem
+    raises ``DawnDataError(path, ...)``."""
+    from dawn_model.pipeline_files import resolve_pipeline
+
+    path = resolve_pipeline(path)
     try:
         with path.open("rb") as f:
             raw = tomllib.load(f)
