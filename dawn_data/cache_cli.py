@@ -14,17 +14,23 @@ from typing import Optional
 
 import typer
 
+from dawn_data.cli_support import choices
 from dawn_data.errors import DawnDataError
+from dawn_data.latent_cache import DTYPES, LEVELS
+
+CacheLevel = choices("CacheLevel", list(LEVELS))
+CacheDtype = choices("CacheDtype", list(DTYPES))
+Precision = choices("Precision", ["bf16", "fp32"])
 
 
 def cache_latents(
     dataset: Path = typer.Argument(..., help="Unified dataset folder (with its window index)."),
     checkpoint: Path = typer.Option(..., "--checkpoint", help="Training checkpoint or run folder."),
-    level: str = typer.Option(
+    level: CacheLevel = typer.Option(
         ..., "--level", help="encoder (dense tokens, stage 2) or resampler (z, z_target)."
     ),
     out: Path = typer.Option(..., "--out", help="Cache folder to write (resumed if it holds the same plan)."),
-    dtype: str = typer.Option("bf16", "--dtype", help="Storage dtype: bf16, fp16 or fp32."),
+    dtype: CacheDtype = typer.Option("bf16", "--dtype", help="Storage dtype of the latents."),
     batch_size: int = typer.Option(16, "--batch-size", min=1, help="Clips per encoder forward pass."),
     shard_size: Optional[int] = typer.Option(
         None, "--shard-size", min=1, help="Windows per shard (default: about 256 MiB per shard)."
@@ -33,7 +39,9 @@ def cache_latents(
         None, "--stride", min=1, help="Window index stride (default: smallest)."
     ),
     device: Optional[str] = typer.Option(None, "--device", help="cpu, cuda or cuda:N (default: GPU if any)."),
-    precision: str = typer.Option("bf16", "--precision", help="bf16 autocast where supported, or fp32."),
+    precision: Precision = typer.Option(
+        "bf16", "--precision", help="bf16 autocast where supported, or fp32."
+    ),
     overwrite: bool = typer.Option(
         False, "--overwrite", help="Replace a cache of different inputs at --out."
     ),
@@ -43,14 +51,14 @@ def cache_latents(
         summary = build_cache(
             dataset,
             checkpoint,
-            level,
+            level.value,
             out,
-            dtype=dtype,
+            dtype=dtype.value,
             batch_size=batch_size,
             shard_size=shard_size,
             stride=stride,
             device=device,
-            precision=precision,
+            precision=precision.value,
             overwrite=overwrite,
         )
     except DawnDataError as e:
@@ -79,8 +87,6 @@ def build_cache(
 
     from dawn_data.dataset import Dataset, windows_filename
     from dawn_data.latent_cache import (
-        DTYPES,
-        LEVELS,
         CachePlan,
         dataset_fingerprint,
         finalize,

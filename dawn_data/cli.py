@@ -3,13 +3,21 @@
 from __future__ import annotations
 
 import inspect
-import sys
+import json
 from pathlib import Path
 from typing import Optional
 
 import typer
 
-from dawn_data.cli_support import bad_input_exits_1
+from dawn_data.cli_support import (
+    add_version_option,
+    bad_input_exits_1,
+    bar_progress,
+    choices,
+    progress_bar,
+)
+from dawn_data.sources import SOURCES
+from dawn_data.synth import WRITERS
 
 app = typer.Typer(
     help="Unified driving dataset tools: synthetic corpora, conversion, window index, validation.",
@@ -17,12 +25,17 @@ app = typer.Typer(
     add_completion=False,
     pretty_exceptions_enable=False,
 )
+add_version_option(app, "dawn-data")
+
+SynthFormat = choices("SynthFormat", sorted(WRITERS))
+SourceName = choices("SourceName", sorted(SOURCES))
+ConvertSplit = choices("ConvertSplit", ["auto", "train", "val", "test"])
 
 
 @app.command()
 @bad_input_exits_1
 def synth(
-    source: str = typer.Argument(..., help="Format to write: nuscenes, navsim, covla, drivingdojo or mcap."),
+    source: SynthFormat = typer.Argument(..., help="Format to write (a source's real on-disk format)."),
     out: Path = typer.Option(..., "--out", help="Folder to create (must not exist)."),
     logs: int = typer.Option(4, "--logs", min=1, help="Number of logs (scenes) to generate."),
     seconds: float = typer.Option(20.0, "--seconds", min=1.0, help="Duration of each log in seconds."),
@@ -32,10 +45,9 @@ def synth(
     ),
 ) -> None:
     """Write a small synthetic corpus of the procedural world in SOURCE's real on-disk format."""
-    from dawn_data.synth import WRITERS, get_writer
+    from dawn_data.synth import get_writer
 
-    if source not in WRITERS:
-        raise typer.BadParameter(f"unknown format {source!r}; known: {', '.join(sorted(WRITERS))}")
+    source = source.value
     if out.exists():
         raise FileExistsError(f"{out} exists; choose a new folder")
     writer = get_writer(source)
@@ -51,9 +63,7 @@ def synth(
 @app.command()
 @bad_input_exits_1
 def convert(
-    source: str = typer.Argument(
-        ..., help="Source corpus format: nuscenes, navsim, covla, drivingdojo or mcap."
-    ),
+    source: SourceName = typer.Argument(..., help="Source corpus format."),
     src: Path = typer.Option(..., "--src", help="Root folder of the source corpus."),
     out: Path = typer.Option(..., "--out", help="Unified dataset folder to write."),
     workers: int = typer.Option(1, "--workers", min=1, help="Processes converting logs in parallel."),
@@ -62,7 +72,9 @@ def convert(
     size: str = typer.Option(
         "512x256", "--size", help="Video frame size WIDTHxHEIGHT (resize to cover + crop)."
     ),
-    split: str = typer.Option("auto", "--split", help="train, val, test, or auto (the source's own split)."),
+    split: ConvertSplit = typer.Option(
+        "auto", "--split", help="Split of every log, or auto (the source's own split)."
+    ),
     overwrite: bool = typer.Option(False, "--overwrite", help="Replace an existing dataset at --out."),
     resume: bool = typer.Option(False, "--resume", help="Keep finished logs of an interrupted run."),
     version: Optional[str] = typer.Option(None, "--version", help="nuscenes: table version (auto-detected)."),
@@ -77,16 +89,10 @@ def convert(
     ),
 ) -> None:
     """Convert a source corpus into the unified Parquet + MP4 dataset."""
-    from tqdm import tqdm
-
     from dawn_data.convert import ConvertOptions, parse_shard, parse_size
     from dawn_data.convert import convert as run_convert
-    from dawn_data.sources import SOURCES
 
-    if source not in SOURCES:
-        raise typer.BadParameter(f"unknown source {source!r}; known: {', '.join(sorted(SOURCES))}")
-    if split not in ("auto", "train", "val", "test"):
-        raise typer.BadParameter("--split must be train, val, test or auto")
+    source, split = source.value, split.value
     if overwrite and resume:
         raise typer.BadParameter("--overwrite and --resume exclude each other")
     width, height = parse_size(size)
@@ -94,7 +100,7 @@ def convert(
         source, source_option, version=version, image_topic=image_topic, pose_topic=pose_topic
     )
     options = ConvertOptions(fps=fps, width=width, height=height, split=split, source_options=source_options)
-    bar = tqdm(desc=f"convert {source}", unit="log", file=sys.stderr, dynamic_ncols=True)
+    bar = progress_bar(f"convert {source}", "log")
     frames = 0
 
     def progress(done: int, total: int, result: dict) -> None:
@@ -168,11 +174,13 @@ def index(
     ),
 ) -> None:
     """Build the sliding-window index index/windows-hH-fF-sS.parquet."""
+    import pyarrow.parquet as pq
+
     from dawn_data.dataset import Dataset
     from dawn_data.windows import build_index
 
-    path = build_index(Dataset(dataset), history, future, stride)
-    import pyarrow.parquet as pq
+    with progress_bar("index", "log") as bar:
+        path = build_index(Dataset(dataset), history, future, stride, progress=bar_progress(bar))
 
     typer.echo(f"wrote {pq.read_metadata(path).num_rows} windows to {path}")
 
@@ -189,7 +197,8 @@ def merge(
     """Merge shard outputs (or datasets with disjoint logs) into one dataset."""
     from dawn_data.merge import merge as run_merge
 
-    run_merge(inputs, out, overwrite=overwrite)
+    with progress_bar("merge", "log") as bar:
+        run_merge(inputs, out, overwrite=overwrite, progress=bar_progress(bar))
     typer.echo(f"merged {len(inputs)} datasets into {out}")
 
 
@@ -198,7 +207,8 @@ def validate(dataset: Path = typer.Argument(..., help="Unified dataset folder.")
     """Check schema, frame counts, videos, index and maps; exit 0 only if all agree."""
     from dawn_data.validate import validate as run_validate
 
-    problems = run_validate(dataset)
+    with progress_bar("validate", "log") as bar:
+        problems = run_validate(dataset, progress=bar_progress(bar))
     for p in problems:
         typer.echo(f"problem: {p}", err=True)
     if problems:
@@ -209,11 +219,14 @@ def validate(dataset: Path = typer.Argument(..., help="Unified dataset folder.")
 
 @app.command()
 @bad_input_exits_1
-def info(dataset: Path = typer.Argument(..., help="Unified dataset folder.")) -> None:
+def info(
+    dataset: Path = typer.Argument(..., help="Unified dataset folder."),
+    as_json: bool = typer.Option(False, "--json", help="Print the summary as one JSON object."),
+) -> None:
     """Counts, durations, sources, splits and disk use of a dataset."""
-    from dawn_data.info import describe
+    from dawn_data.info import describe, summary
 
-    typer.echo(describe(dataset))
+    typer.echo(json.dumps(summary(dataset), indent=2) if as_json else describe(dataset))
 
 
 @app.command()

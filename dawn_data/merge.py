@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import os
 import shutil
+from collections.abc import Callable
 from pathlib import Path
 
 import pyarrow.compute as pc
@@ -30,7 +31,12 @@ def _link_or_copy(src: Path, dst: Path) -> None:
         shutil.copy2(src, dst)
 
 
-def merge(inputs: list[Path], out: Path, overwrite: bool = False) -> Path:
+def merge(
+    inputs: list[Path],
+    out: Path,
+    overwrite: bool = False,
+    progress: Callable[[int, int], None] | None = None,
+) -> Path:
     """Merge datasets with disjoint logs into `out`; shards of one run must all be present."""
     if not inputs:
         raise ValueError("merge needs at least one input dataset")
@@ -70,6 +76,7 @@ def merge(inputs: list[Path], out: Path, overwrite: bool = False) -> Path:
         cameras: dict = {}
         skipped: dict = {}
         sources: list[str] = []
+        merged = 0
         for ds in datasets:
             cameras.update({k: v for k, v in ds.info["camera_calibration"].items() if k not in cameras})
             skipped.update(ds.info.get("skipped_logs") or {})
@@ -77,6 +84,9 @@ def merge(inputs: list[Path], out: Path, overwrite: bool = False) -> Path:
             frames = pq.read_table([str(p) for p in ds.frames_files], schema=arrow_schema("frames"))
             logs = pq.read_table(ds.root / "meta" / "logs.parquet", schema=arrow_schema("logs"))
             for row_index, row in enumerate(logs.to_pylist()):
+                if progress is not None:
+                    progress(merged, len(seen))
+                merged += 1
                 lid = row["log_id"]
                 parts = writer.parts(lid)
                 _link_or_copy(ds.video_path(lid, row["camera"]), parts.video(row["camera"]))
@@ -87,6 +97,8 @@ def merge(inputs: list[Path], out: Path, overwrite: bool = False) -> Path:
                 write_json_atomic(
                     {"log_id": lid, "source_log": row["source_log"], "frames": row["num_frames"]}, parts.done
                 )
+        if progress is not None:
+            progress(merged, len(seen))
         info = {k: first[k] for k in ("fps", "image_width", "image_height", "video_codec")}
         fingerprints = sorted({ds.info["source_fingerprint"] for ds in datasets})
         info.update(

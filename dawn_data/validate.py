@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import re
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -51,8 +52,10 @@ def _read(path: Path, schema_name: str, problems: list[str]) -> pa.Table | None:
     return table
 
 
-def validate(root: str | Path, check_videos: bool = True) -> list[str]:
-    """All problems found in the dataset at `root` (empty list = valid)."""
+def validate(
+    root: str | Path, check_videos: bool = True, progress: Callable[[int, int], None] | None = None
+) -> list[str]:
+    """All problems found in the dataset at `root` (empty list = valid); `progress(done, total)` per log."""
     root = Path(root)
     problems: list[str] = []
     info_path = root / "meta" / "info.json"
@@ -105,7 +108,9 @@ def validate(root: str | Path, check_videos: bool = True) -> list[str]:
     for lid, pos, cnt in zip(uniq, first_pos, counts):
         starts[lid] = (int(pos), int(cnt))
     width, height = info["image_width"], info["image_height"]
-    for row in log_rows:
+    for done, row in enumerate(log_rows):
+        if progress is not None:
+            progress(done, len(log_rows))
         lid = row["log_id"]
         pos, cnt = starts.get(lid, (0, 0))
         if cnt != row["num_frames"]:
@@ -156,6 +161,8 @@ def validate(root: str | Path, check_videos: bool = True) -> list[str]:
                         problems.append(f"{map_path}: {len(bad)} geometries are not valid polygons")
                 except shapely.errors.GEOSException as e:
                     problems.append(f"{map_path}: invalid WKB ({e})")
+    if progress is not None:
+        progress(len(log_rows), len(log_rows))
     for video in (root / "videos").glob("*/*.mp4"):
         if video.stem not in starts and video.stem not in set(listed):
             problems.append(f"{video}: video of a log that is not in logs.parquet")

@@ -6,6 +6,7 @@ resampling gap inside), so a log shorter than H + F frames produces none.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -39,14 +40,25 @@ def windows_for_log(t_us: np.ndarray, fps: float, history: int, future: int, str
     return anchors
 
 
-def build_index(dataset: Dataset, history: int = 4, future: int = 12, stride: int = 1) -> Path:
-    """Write index/windows-hH-fF-sS.parquet for the dataset; returns its path."""
+def build_index(
+    dataset: Dataset,
+    history: int = 4,
+    future: int = 12,
+    stride: int = 1,
+    progress: Callable[[int, int], None] | None = None,
+) -> Path:
+    """Write index/windows-hH-fF-sS.parquet for the dataset; returns its path. `progress(done, total)`
+    is called per log."""
     frames = dataset.scan_frames().select("log_id", "frame_index", "timestamp_us").collect()
     splits = dict(zip(dataset.logs["log_id"].to_list(), dataset.logs["split"].to_list()))
     rows: dict[str, list] = {
         k: [] for k in ("window_id", "log_id", "anchor_frame", "first_frame", "last_frame", "split")
     }
-    for (log_id,), part in frames.sort("log_id", "frame_index").group_by("log_id", maintain_order=True):
+    groups = frames.sort("log_id", "frame_index").group_by("log_id", maintain_order=True)
+    num_logs = frames["log_id"].n_unique()
+    for done, ((log_id,), part) in enumerate(groups):
+        if progress is not None:
+            progress(done, num_logs)
         for anchor in windows_for_log(part["timestamp_us"].to_numpy(), dataset.fps, history, future, stride):
             rows["window_id"].append(f"{log_id}/{anchor:05d}")
             rows["log_id"].append(log_id)
@@ -54,6 +66,8 @@ def build_index(dataset: Dataset, history: int = 4, future: int = 12, stride: in
             rows["first_frame"].append(anchor - history + 1)
             rows["last_frame"].append(anchor + future)
             rows["split"].append(splits[log_id])
+    if progress is not None:
+        progress(num_logs, num_logs)
     path = dataset.root / "index" / windows_filename(history, future, stride)
     write_table_atomic(pa.table(rows, schema=arrow_schema("windows")), path)
     return path

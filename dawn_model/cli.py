@@ -2,12 +2,13 @@
 
 from __future__ import annotations
 
+import sys
 from pathlib import Path
 from typing import Optional
 
 import typer
 
-from dawn_data.cli_support import bad_input_exits_1
+from dawn_data.cli_support import add_version_option, bad_input_exits_1, choices, progress_bar
 
 app = typer.Typer(
     help="DAWN model: info, training, evaluation and benchmarks.",
@@ -15,30 +16,52 @@ app = typer.Typer(
     add_completion=False,
     pretty_exceptions_enable=False,
 )
+add_version_option(app, "dawn-model")
+
+Protocol = choices("Protocol", ["nuscenes", "navsim"])
+BenchDevice = choices("BenchDevice", ["cpu", "cuda"])
+BenchDtype = choices("BenchDtype", ["fp32", "bf16"])
 
 
 @app.command()
 @bad_input_exits_1
 def info(
-    pipeline: Path = typer.Option(..., "--pipeline", help="Pipeline TOML, e.g. pipelines/paper_navsim.toml."),
+    pipeline: Path = typer.Option(
+        ..., "--pipeline", help="Pipeline TOML file, or a shipped pipeline's name (e.g. paper_navsim)."
+    ),
+    as_json: bool = typer.Option(False, "--json", help="Print the counts as one JSON object."),
 ) -> None:
     """Print the parameter count of every module (built on the meta device: no memory needed)."""
+    import dataclasses
+    import json
+
     from dawn_model.config import load_pipeline
     from dawn_model.summary import build_meta, format_counts, parameter_counts
 
     cfg = load_pipeline(pipeline)
-    typer.echo(format_counts(cfg, parameter_counts(build_meta(cfg.model))))
+    rows = parameter_counts(build_meta(cfg.model))
+    if as_json:
+        doc = {
+            "pipeline": cfg.name,
+            "description": cfg.description,
+            "modules": [dataclasses.asdict(r) for r in rows],
+        }
+        typer.echo(json.dumps(doc, indent=2))
+    else:
+        typer.echo(format_counts(cfg, rows))
 
 
 @app.command()
 @bad_input_exits_1
 def bench(
-    pipeline: Path = typer.Option(..., "--pipeline", help="Pipeline TOML giving the model configuration."),
+    pipeline: Path = typer.Option(
+        ..., "--pipeline", help="Pipeline TOML (or a shipped pipeline's name) giving the model configuration."
+    ),
     checkpoint: Optional[Path] = typer.Option(
         None, "--checkpoint", help="DAWN weights (.safetensors); random initialisation if left out."
     ),
-    device: str = typer.Option("cpu", "--device", help="cpu or cuda."),
-    dtype: str = typer.Option("fp32", "--dtype", help="fp32, or bf16 (autocast)."),
+    device: BenchDevice = typer.Option("cpu", "--device", help="Device to time on."),
+    dtype: BenchDtype = typer.Option("fp32", "--dtype", help="fp32, or bf16 (autocast)."),
     repeats: int = typer.Option(10, "--repeats", min=1, help="Timed runs per measurement (median reported)."),
     warmup: int = typer.Option(2, "--warmup", min=0, help="Untimed runs before each measurement."),
     batch: int = typer.Option(1, "--batch", min=1, help="Samples per call."),
@@ -52,10 +75,7 @@ def bench(
     from dawn_model.dawn import DAWN
     from dawn_model.serialization import load_weights
 
-    if device not in ("cpu", "cuda"):
-        raise typer.BadParameter(f"--device must be cpu or cuda, got {device!r}")
-    if dtype not in ("fp32", "bf16"):
-        raise typer.BadParameter(f"--dtype must be fp32 or bf16, got {dtype!r}")
+    device, dtype = device.value, dtype.value
     if device == "cuda" and not torch.cuda.is_available():
         raise ValueError("--device cuda was asked for but no CUDA device is available")
     if threads:
@@ -88,12 +108,16 @@ ABLATIONS = {
     "action-to-world": {"action_to_world": False},
     "interaction": {"world_to_action": False, "action_to_world": False},
 }
+AblationSwitch = choices("AblationSwitch", list(ABLATIONS))
 
 
 def _device(name: str | None):
     import torch
 
-    return torch.device(name or ("cuda" if torch.cuda.is_available() else "cpu"))
+    try:
+        return torch.device(name or ("cuda" if torch.cuda.is_available() else "cpu"))
+    except RuntimeError as e:
+        raise typer.BadParameter(f"--device: {e}") from None
 
 
 def _splits(text: str) -> list[str]:
@@ -105,6 +129,7 @@ def _splits(text: str) -> list[str]:
 
 
 def _interaction_options(rounds: int | None, rollout: float | None, ablate: str | None) -> dict:
+    ablate = getattr(ablate, "value", ablate)
     options: dict = {}
     if rounds is not None:
         options["rounds"] = rounds
@@ -137,13 +162,15 @@ def _setting_label(model, options: dict) -> str:
 def eval_command(
     checkpoint: Path = typer.Option(..., "--checkpoint", help="Stage-4 run folder or checkpoint."),
     data: Path = typer.Option(..., "--data", help="Unified dataset with its window index."),
-    protocol: str = typer.Option(..., "--protocol", help="nuscenes (L2, collision) or navsim (PDMS)."),
+    protocol: Protocol = typer.Option(
+        ..., "--protocol", help="nuscenes (L2, collision) or navsim (PDMS re-implementation)."
+    ),
     split: str = typer.Option("val,test", "--split", help="Held-out splits to evaluate (comma-separated)."),
     rounds: Optional[int] = typer.Option(
         None, "--rounds", min=0, help="Interactive rounds K (default: config)."
     ),
     rollout: Optional[float] = typer.Option(None, "--rollout", min=0.0, help="World rollout T_w in seconds."),
-    ablate: Optional[str] = typer.Option(
+    ablate: Optional[AblationSwitch] = typer.Option(
         None, "--ablate", help="Switch off world-to-action, action-to-world, or both (interaction)."
     ),
     out: Optional[Path] = typer.Option(
@@ -169,23 +196,41 @@ def eval_command(
     )
     from dawn_model.evaluate import score as score_plans
 
-    if protocol not in ("nuscenes", "navsim"):
-        raise typer.BadParameter("--protocol must be nuscenes or navsim")
+    protocol = protocol.value
     options = _interaction_options(rounds, rollout, ablate)
-    model, ckpt_path = load_dawn(checkpoint, _device(device))
-    windows = eval_windows(Dataset(data), model, _splits(split), limit=limit)
-    typer.echo(
-        f"evaluating {len(windows)} windows of {data} ({split}) under the {protocol} protocol", err=True
-    )
-    z, c = encode_windows(model, windows)
-    label = _setting_label(model, options)
-    plans = {label: plan_windows(model, z, c, seed=seed, **options).trajectory}
-    if options.get("rounds", model.cfg.interaction.rounds) != 0:
-        # K = 0 is the proposal a_0, which no interaction switch touches.
-        plans[PROPOSAL_LABEL] = plan_windows(model, z, c, seed=seed, rounds=0).trajectory
-    plans.update(baselines(windows, protocol, epochs=mlp_epochs, seed=seed))
-    results = score_plans(protocol, plans, windows.scenes)
-    results[label]["Lat. (ms)"] = plan_latency_ms(model, windows, **options)
+    dev, splits = _device(device), _splits(split)
+    # one step per stage of the evaluation (each a batched library call without hooks of its own)
+    bar = progress_bar(f"eval {protocol}", "step", total=7)
+
+    def step(label: str) -> None:
+        bar.set_postfix_str(label)
+        bar.update(1)
+
+    try:
+        model, ckpt_path = load_dawn(checkpoint, dev)
+        step("model loaded")
+        windows = eval_windows(Dataset(data), model, splits, limit=limit)
+        bar.write(
+            f"evaluating {len(windows)} windows of {data} ({split}) under the {protocol} protocol",
+            file=sys.stderr,
+        )
+        step("windows read")
+        z, c = encode_windows(model, windows)
+        label = _setting_label(model, options)
+        step("encoded")
+        plans = {label: plan_windows(model, z, c, seed=seed, **options).trajectory}
+        if options.get("rounds", model.cfg.interaction.rounds) != 0:
+            # K = 0 is the proposal a_0, which no interaction switch touches.
+            plans[PROPOSAL_LABEL] = plan_windows(model, z, c, seed=seed, rounds=0).trajectory
+        step("planned")
+        plans.update(baselines(windows, protocol, epochs=mlp_epochs, seed=seed))
+        step("baselines")
+        results = score_plans(protocol, plans, windows.scenes)
+        step("scored")
+        results[label]["Lat. (ms)"] = plan_latency_ms(model, windows, **options)
+        step("latency")
+    finally:
+        bar.close()
     title = "PDMS (re-implementation)" if protocol == "navsim" else "nuScenes open-loop planning"
     out = out or ckpt_path.parent / f"eval-{protocol}"
     notes = [
@@ -206,7 +251,7 @@ def eval_command(
 def ablate(
     checkpoint: Path = typer.Option(..., "--checkpoint", help="Stage-4 run folder or checkpoint."),
     data: Path = typer.Option(..., "--data", help="Unified dataset with its window index."),
-    protocol: str = typer.Option(
+    protocol: Protocol = typer.Option(
         "navsim", "--protocol", help="navsim (PDMS tables, as the seed) or nuscenes."
     ),
     out: Optional[Path] = typer.Option(
@@ -226,20 +271,17 @@ def ablate(
     """The seed's ablation tables: rounds, rollout horizon, coupling directions, resampler tokens."""
     import json
 
-    from tqdm import tqdm
-
     from dawn_data.dataset import Dataset
     from dawn_model.ablate import headline, markdown_tables, run_ablations
     from dawn_model.evaluate import eval_windows, load_dawn
     from dawn_model.visualize import plot_metric_vs_rounds
 
-    if protocol not in ("nuscenes", "navsim"):
-        raise typer.BadParameter("--protocol must be nuscenes or navsim")
+    protocol = protocol.value
     dev = _device(device)
     model, ckpt_path = load_dawn(checkpoint, dev)
     model_64 = load_dawn(checkpoint_64, dev)[0] if checkpoint_64 else None
     windows = eval_windows(Dataset(data), model, _splits(split), limit=limit, with_train=False)
-    bar = tqdm(desc="ablate", total=max_rounds + 1 + 5 + 2, unit="setting")
+    bar = progress_bar("ablate", "setting", total=max_rounds + 1 + 5 + 2)
 
     def progress(label: str) -> None:
         bar.set_postfix_str(label)
@@ -281,9 +323,7 @@ def visualize(
     out: Path = typer.Option(..., "--out", help="Folder for the pictures."),
     windows_count: int = typer.Option(8, "--windows", min=1, help="Number of windows to draw."),
     split: str = typer.Option("val,test", "--split", help="Splits to draw windows from (comma-separated)."),
-    protocol: str = typer.Option(
-        "navsim", "--protocol", help="Metric of the rounds plot: navsim or nuscenes."
-    ),
+    protocol: Protocol = typer.Option("navsim", "--protocol", help="Metric of the rounds plot."),
     rounds_plot: bool = typer.Option(
         True, "--rounds-plot/--no-rounds-plot", help="Also plot the metric vs K."
     ),
@@ -297,6 +337,7 @@ def visualize(
     from dawn_model.evaluate import encode_windows, eval_windows, load_dawn, plan_windows
     from dawn_model.visualize import plot_metric_vs_rounds, write_window_panels
 
+    protocol = protocol.value
     model, _ = load_dawn(checkpoint, _device(device))
     ds = Dataset(data)
     few = eval_windows(ds, model, _splits(split), limit=windows_count, with_train=False)
