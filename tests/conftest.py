@@ -9,6 +9,8 @@ from dawn_data import sources
 from dawn_data.records import Agent, Camera, FrameRecord, LogRecord
 from dawn_data.sources.base import Source
 
+pytest_plugins = ["tests.small_datasets"]
+
 
 def pattern_image(k: int, h: int = 180, w: int = 320) -> np.ndarray:
     """A frame whose content identifies k: a flat colour plus a bar at a k-dependent column."""

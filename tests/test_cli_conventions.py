@@ -4,6 +4,7 @@ values are usage errors (exit 2), `info --json`, progress bars on stderr."""
 from __future__ import annotations
 
 import json
+import shutil
 
 import pytest
 from typer.testing import CliRunner
@@ -16,16 +17,12 @@ from dawn_model.cli import app as model_app
 runner = CliRunner()
 
 
-@pytest.fixture(scope="module")
-def dataset(tmp_path_factory):
-    tmp = tmp_path_factory.mktemp("cli")
-    for args in (
-        ["synth", "navsim", "--out", str(tmp / "raw"), "--logs", "2", "--seconds", "9"],
-        ["convert", "navsim", "--src", str(tmp / "raw"), "--out", str(tmp / "data"), "--size", "128x64"],
-    ):
-        result = runner.invoke(data_app, args)
-        assert result.exit_code == 0, result.output
-    return tmp / "data"
+@pytest.fixture()
+def dataset(small_navsim, tmp_path):
+    """A copy of the shared small dataset without its index (the index test writes it)."""
+    copy = tmp_path / "data"
+    shutil.copytree(small_navsim, copy, ignore=shutil.ignore_patterns("index"))
+    return copy
 
 
 @pytest.mark.parametrize(("app", "prog"), [(data_app, "dawn-data"), (model_app, "dawn-model")])
@@ -93,10 +90,10 @@ def test_data_info_json_matches_the_text(dataset):
     result = runner.invoke(data_app, ["info", str(dataset), "--json"])
     assert result.exit_code == 0, result.output
     doc = json.loads(result.stdout)
-    assert doc["logs"] == 2 and doc["frames"] == 36 and doc["image_size"] == [128, 64]
-    assert sum(s["logs"] for s in doc["splits"].values()) == 2
+    assert doc["logs"] == 4 and doc["frames"] == 96 and doc["image_size"] == [128, 64]
+    assert doc["splits"] == {"test": {"logs": 1, "frames": 24}, "train": {"logs": 3, "frames": 72}}
     assert doc["disk_bytes"]["total"] >= doc["disk_bytes"]["videos"] > 0
-    assert "logs         2, frames 36" in describe(dataset)
+    assert "logs         4, frames 96" in describe(dataset)
 
 
 def test_model_info_json():
@@ -119,5 +116,5 @@ def test_progress_bar_on_stderr(dataset, tmp_path, command):
         args = ["merge", str(dataset), "--out", str(tmp_path / "merged")]
     result = runner.invoke(data_app, args)
     assert result.exit_code == 0, result.output
-    assert f"{command}: 100%" in result.stderr and "2/2" in result.stderr
+    assert f"{command}: 100%" in result.stderr and "4/4" in result.stderr
     assert "100%" not in result.stdout  # results only on stdout
