@@ -10,17 +10,19 @@ Item i is window i of the index `windows-hH-fF-sS` (built by `dawn-data index`),
 Everything geometric is in the anchor frame's ego coordinates (x forward, y left, metres; yaw
 counter-clockwise, radians); the anchor is the window's last history frame.
 
-| field | shape, dtype | what |
-|---|---|---|
-| `clip` | (T, H, W, 3) uint8 | front-camera frames at the `clip` offsets (RGB, as stored) |
-| `ego_status` | (E + 3 P,) float32 | `ego_features` at the anchor, then P past poses (oldest first); NaN where the source has no value |
-| `command` | () int64 | driving command at the anchor: 0 left, 1 straight, 2 right, 3 unknown |
-| `history_poses` | (Th, 3) float32 | ego (x, y, yaw) at the `history_poses` offsets; the anchor's is (0, 0, 0) |
-| `future_poses` | (Tf, 3) float32 | ego (x, y, yaw) at the `future_poses` offsets: the planning target |
-| `agents` | (A, 7) float32 | boxes at the anchor, nearest first: x, y, yaw, length, width, vx, vy (velocity 0 where unknown) |
-| `agents_mask` | (A,) bool | which rows of `agents` are real (the rest is padding) |
-| `bev` | (L, S, S) uint8 | map layers rasterised around the ego: 1 inside a polygon; row 0 is `bev_range_m` ahead, column 0 is `bev_range_m` to the left |
-| `index`, `window_id` | () int64, str | position in this dataset and the window's id (LOG_ID/ANCHOR) |
+Fields (shape, dtype):
+
+- `clip` (T, H, W, 3) uint8: front-camera frames at the `clip` offsets (RGB, as stored).
+- `ego_status` (E + 3 P,) float32: `ego_features` at the anchor, then P past poses (oldest first);
+  NaN where the source has no value.
+- `command` () int64: driving command at the anchor: 0 left, 1 straight, 2 right, 3 unknown.
+- `history_poses` (Th, 3) float32: ego (x, y, yaw) at the `history_poses` offsets; the anchor's is 0.
+- `future_poses` (Tf, 3) float32: ego (x, y, yaw) at the `future_poses` offsets: the planning target.
+- `agents` (A, 7) float32: boxes at the anchor, nearest first: x, y, yaw, length, width, vx, vy
+  (velocity 0 where the source has none); `agents_mask` (A,) bool: the real rows (the rest is padding).
+- `bev` (L, S, S) uint8: the map layers rasterised around the ego, 1 inside a polygon; row 0 lies
+  `bev_range_m` ahead, column 0 `bev_range_m` to the left, cells `bev_resolution_m` wide.
+- `index` () int64 and `window_id` str: the position in this dataset and the window (LOG_ID/ANCHOR).
 
 Offsets are in seconds relative to the anchor, in the spirit of LeRobot's `delta_timestamps`:
 `delta_s={"clip": [-1.5, -0.5, 0.0], "future_poses": [1.0, 2.0, 3.0]}` picks those frames of each
