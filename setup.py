@@ -10,7 +10,8 @@ setup(
     packages=find_packages(include=["dawn_data*", "dawn_model*"]) + list(SHIPPED),
     package_dir={package: folder for package, (folder, _) in SHIPPED.items()},
     package_data={
-        "": ["*.json", "*.toml", "*.yaml"],
+        "": ["*.json", "*.toml"],
+        "dawn_model.navsim_config": ["agent/*.yaml"],  # NAVSIM's hydra config group `agent`
         **{p: [pattern] for p, (_, pattern) in SHIPPED.items()},
     },
 )

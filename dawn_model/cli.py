@@ -8,7 +8,14 @@ from typing import Optional
 
 import typer
 
-from dawn_data.cli_support import add_version_option, bad_input_exits_1, choices, progress_bar
+from dawn_data.cli_support import (
+    add_version_option,
+    bad_input_exits_1,
+    bar_progress,
+    choices,
+    fail,
+    progress_bar,
+)
 
 app = typer.Typer(
     help="DAWN model: info, training, evaluation and benchmarks.",
@@ -425,6 +432,59 @@ def plan(
             }
         )
     )
+
+
+SubmissionSplit = choices("SubmissionSplit", ["train", "val", "test", "all"])
+
+
+@app.command("navsim-submission")
+@bad_input_exits_1
+def navsim_submission(
+    checkpoint: Path = typer.Option(..., "--checkpoint", help="Stage-4 run folder or checkpoint."),
+    data: Path = typer.Option(
+        ...,
+        "--data",
+        help="Unified dataset converted from NAVSIM's OpenScene logs (dawn-data convert navsim).",
+    ),
+    out: Path = typer.Option(..., "--out", help="Submission file to write (submission.pkl)."),
+    split: SubmissionSplit = typer.Option("test", "--split", help="Logs to plan (all: every log)."),
+    tokens: Optional[Path] = typer.Option(
+        None, "--tokens", help="Text file of scene tokens, one a line: plan only these."
+    ),
+    team_name: str = typer.Option("", "--team-name", help="Submission field team_name."),
+    authors: str = typer.Option("", "--authors", help="Submission field authors."),
+    email: str = typer.Option("", "--email", help="Submission field email."),
+    institution: str = typer.Option("", "--institution", help="Submission field institution."),
+    country: str = typer.Option("", "--country", help="Submission field 'country / region'."),
+    rounds: Optional[int] = typer.Option(
+        None, "--rounds", min=0, help="Interactive rounds K (default: config)."
+    ),
+    device: Optional[str] = typer.Option(None, "--device", help="cpu or cuda (default: GPU if any)."),
+    seed: int = typer.Option(0, "--seed", help="Seed of the diffusion noise."),
+) -> None:
+    """Write NAVSIM's submission file (v1.1 format, keyed by scene token) through DawnNavsimAgent, for
+    NAVSIM's run_pdm_score_from_submission; needs the navsim package."""
+    from dawn_data.dataset import Dataset
+    from dawn_model.navsim_submission import NAVSIM_VERSION, read_tokens, write_submission
+
+    dev = _device(device)
+    try:
+        from dawn_model.navsim_agent import DawnNavsimAgent
+    except ImportError as e:
+        fail(str(e))
+    agent = DawnNavsimAgent(str(checkpoint), device=str(dev), rounds=rounds, seed=seed)
+    team = {
+        "team_name": team_name,
+        "authors": authors,
+        "email": email,
+        "institution": institution,
+        "country / region": country,
+    }
+    wanted = read_tokens(tokens) if tokens is not None else None
+    splits = None if split.value == "all" else [split.value]
+    with progress_bar("navsim-submission", "scene") as bar:
+        count = write_submission(agent, Dataset(data), out, splits, wanted, team, progress=bar_progress(bar))
+    typer.echo(f"wrote {count} predictions (NAVSIM v{NAVSIM_VERSION} submission format) to {out}")
 
 
 def _register_training() -> None:

@@ -1,12 +1,15 @@
 """NAVSIM `AbstractAgent` adapter, for official (simulator-based) PDM scores of a DAWN planner.
 
-With the navsim package (and nuplan-devkit) installed, point NAVSIM's agent config at
-`dawn_model.navsim_agent.DawnNavsimAgent`:
+With the navsim package (and nuplan-devkit) installed, NAVSIM's scripts take the shipped agent config
+`dawn_model/navsim_config/agent/dawn_agent.yaml` (hydra target `DawnNavsimAgent`, which loads a DAWN run
+or checkpoint folder itself through `dawn_model.navsim_planner.DawnPlanner`):
 
-    agent:
-      _target_: dawn_model.navsim_agent.DawnNavsimAgent
-      checkpoint_path: /path/to/checkpoint
-      load_planner: {_target_: ..., _partial_: true}   # checkpoint path -> plan function
+    python navsim/planning/script/run_create_submission_pickle.py \
+        'hydra.searchpath=[pkg://dawn_model.navsim_config]' agent=dawn_agent \
+        agent.checkpoint_path=runs/stage4 train_test_split=navtest ...
+
+`dawn-model navsim-submission` writes the same submission file from a unified dataset converted from
+the OpenScene logs (`dawn_model.navsim_submission`).
 
 The agent asks NAVSIM for the front camera (CAM_F0) over the 4 history frames and no lidar, turns
 its `AgentInput` into the inputs DAWN is trained on - a (4, 256, 512, 3) uint8 clip resized the way
@@ -140,18 +143,23 @@ def _agent_class() -> type:
         def __init__(
             self,
             checkpoint_path: str,
+            device: str | None = None,
+            rounds: int | None = None,
+            seed: int = 0,
             plan_fn: PlanFn | None = None,
             load_planner: Callable[[str], PlanFn] | None = None,
             num_history: int = NUM_HISTORY,
             image_width: int = IMAGE_SIZE[0],
             image_height: int = IMAGE_SIZE[1],
         ) -> None:
+            """`checkpoint_path`: a DAWN run or checkpoint folder, loaded on `initialize()` (`device`:
+            default GPU if any; `rounds`: interactive rounds K, default the model's). `plan_fn` or
+            `load_planner` (checkpoint path -> plan function) replace the DAWN planner."""
             sampling = TrajectorySampling(time_horizon=NUM_POSES * POSE_DT, interval_length=POSE_DT)
             # NAVSIM v1 takes (requires_scene); v2 also takes the trajectory sampling.
             params = inspect.signature(AbstractAgent.__init__).parameters
             super().__init__(**({"trajectory_sampling": sampling} if "trajectory_sampling" in params else {}))
-            if plan_fn is None and load_planner is None:
-                raise ValueError("give plan_fn or load_planner (checkpoint path -> plan function)")
+            self._planner_options = {"device": device, "rounds": rounds, "seed": seed}
             self._trajectory_sampling = sampling
             self._checkpoint_path = str(checkpoint_path)
             self._plan = plan_fn
@@ -166,10 +174,21 @@ def _agent_class() -> type:
             if self._plan is None:
                 if not Path(self._checkpoint_path).exists():
                     raise FileNotFoundError(f"{self._checkpoint_path}: checkpoint not found")
-                self._plan = self._load_planner(self._checkpoint_path)
+                if self._load_planner is not None:
+                    self._plan = self._load_planner(self._checkpoint_path)
+                else:
+                    from dawn_model.navsim_planner import DawnPlanner
+
+                    planner = DawnPlanner(self._checkpoint_path, **self._planner_options)
+                    # the clip the model was trained on
+                    self._num_history, self._image_size = planner.num_history, planner.image_size
+                    self._plan = planner
 
         def get_sensor_config(self) -> SensorConfig:
-            return dataclasses.replace(SensorConfig.build_no_sensors(), cam_f0=list(range(self._num_history)))
+            # NAVSIM asks for the config before `initialize()`: the 4 history frames are the most a
+            # DAWN clip takes (the encoder's frames, the last ones of those are used)
+            frames = max(self._num_history, NUM_HISTORY)
+            return dataclasses.replace(SensorConfig.build_no_sensors(), cam_f0=list(range(frames)))
 
         def compute_trajectory(self, agent_input: Any) -> Trajectory:
             if self._plan is None:

@@ -87,14 +87,17 @@ def test_wheel_ships_the_checkout_schemas_and_pipelines(installed, tmp_path):
             "import dawn_data, dawn_model\n"
             "from dawn_data.schema import schemas_dir\n"
             "from dawn_model.pipeline_files import pipelines_dir\n"
-            "print(dawn_data.__file__); print(schemas_dir()); print(pipelines_dir())",
+            "import dawn_model.navsim_config as navsim_config\n"
+            "print(dawn_data.__file__); print(schemas_dir()); print(pipelines_dir())\n"
+            "print(navsim_config.__file__)",
         ],
         tmp_path,
         env,
     )
-    package_file, schemas, pipelines = (Path(line) for line in out.split())
+    package_file, schemas, pipelines, navsim_config = (Path(line) for line in out.split())
     venv = bin_dir.parent
-    for path in (package_file, schemas, pipelines):
+    assert (navsim_config.parent / "agent" / "dawn_agent.yaml").is_file()  # NAVSIM's hydra agent config
+    for path in (package_file, schemas, pipelines, navsim_config):
         assert venv in path.parents, f"{path} is not inside the fresh environment"
         assert root not in path.parents, f"{path} comes from the source tree"
     for installed_dir, source_dir, pattern in (

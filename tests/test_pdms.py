@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 from shapely.geometry import box
 
+from dawn_data.errors import DawnDataError
 from dawn_data.image import resize_cover
 from dawn_model import navsim_agent
 from dawn_model.eval import pdms as P
@@ -432,7 +433,8 @@ def test_navsim_adapter_class_against_navsim_shaped_modules(monkeypatch, tmp_pat
         assert traj.trajectory_sampling.num_poses == 8
         with pytest.raises(FileNotFoundError):
             Agent(str(tmp_path / "missing.ckpt"), load_planner=lambda path: plan).initialize()
-        with pytest.raises(ValueError):
-            Agent(str(ckpt))
+        # without a planner of its own the agent loads the DAWN checkpoint itself, on initialize()
+        with pytest.raises(DawnDataError, match="not a training checkpoint"):
+            Agent(str(ckpt)).initialize()
     finally:
         navsim_agent._agent_class.cache_clear()

@@ -1,0 +1,1 @@
+"""Stand-in package (tests only): see tests/navsim_standin/README.md."""
