@@ -1,4 +1,6 @@
-"""`dawn-data cache-latents`: encode every window of a dataset once and store the latents (DESIGN.md 6).
+"""`dawn-data cache-latents`: encode every window of a dataset once and store the latents.
+
+The cache format is described in docs/architecture.md, "Latent caches".
 
 Registered by the command line as ``app.command("cache-latents")(cache_latents)``; it also runs on its
 own (``python -m dawn_data.cache_cli``), which is how ``torchrun`` starts it on several processes: each

@@ -19,7 +19,7 @@ def windows_filename(history: int, future: int, stride: int) -> str:
 
 
 class Dataset:
-    """A unified dataset on disk (DESIGN.md section 4).
+    """A unified dataset on disk (docs/architecture.md, "The unified dataset").
 
     >>> ds = Dataset("data/synth")
     >>> ds.frames(log_id=ds.log_ids[0], columns=["frame_index", "ego_x"])

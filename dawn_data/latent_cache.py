@@ -1,4 +1,5 @@
-"""Latent cache (DESIGN.md section 6): encoder or resampler latents of every window, memory-mapped.
+"""Latent cache (docs/architecture.md, "Latent caches"): encoder or resampler latents of every window,
+memory-mapped.
 
 Layout::
 

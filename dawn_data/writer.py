@@ -1,4 +1,5 @@
-"""Writing the unified dataset layout (DESIGN.md section 4) atomically and resumably.
+"""Writing the unified dataset layout (docs/architecture.md, "The unified dataset") atomically and
+resumably.
 
 Everything is written into a staging folder beside the output (`.NAME.partial`). Each log lands
 as finished per-log parts (video, frames, log row, map) followed by a `LOG.done` marker, so an

@@ -238,7 +238,13 @@ def eval_command(
         step("latency")
     finally:
         bar.close()
-    title = "PDMS (re-implementation)" if protocol == "navsim" else "nuScenes open-loop planning"
+    from dawn_model.navsim_submission import NAVSIM_VERSION
+
+    title = (
+        f"PDMS (re-implementation, NAVSIM v{NAVSIM_VERSION})"
+        if protocol == "navsim"
+        else "nuScenes open-loop planning"
+    )
     out = out or ckpt_path.parent / f"eval-{protocol}"
     notes = [
         f"{len(windows)} windows of splits {split} of {data}; checkpoint {ckpt_path}",

@@ -2,7 +2,7 @@
 
 The teacher is a frozen deep copy of the student whose parameters follow
 ``teacher = m * teacher + (1 - m) * student`` after every optimiser step, with the momentum ``m`` rising
-linearly from 0.996 to 0.999 over training (DESIGN section 7).
+linearly from 0.996 to 0.999 over training (docs/architecture.md, "Training stages and schedules").
 """
 
 from __future__ import annotations

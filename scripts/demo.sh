@@ -3,7 +3,7 @@
 #   data:  synth (NAVSIM + nuScenes formats) -> convert -> index -> validate -> info -> preview
 #   model: stage 1 (video pretraining) -> encoder cache -> stage 2 (resampler) -> resampler cache
 #          -> stage 3 (world predictor) -> stage 4 (joint world-action)
-#   eval:  PDMS (re-implementation) and nuScenes open-loop metrics beside the baselines, ablations, pictures
+#   eval:  PDMS (re-implementation, NAVSIM v1.1) and nuScenes open-loop metrics beside the baselines, ablations, pictures
 set -euo pipefail
 OUT=${DEMO_OUT:-demo_out}
 LOGS=${DEMO_LOGS:-40}

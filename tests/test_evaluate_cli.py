@@ -85,7 +85,7 @@ def test_eval_reports_model_and_baselines(trained, tmp_path, protocol, metric):
     assert rows["DAWN (K=1, T_w=2 s)"]["Lat. (ms)"] > 0
     assert (tmp_path / "r.md").read_text().count("\n| ") == 5  # header + 4 methods
     if protocol == "navsim":
-        assert report["title"] == "PDMS (re-implementation)"
+        assert report["title"] == "PDMS (re-implementation, NAVSIM v1.1)"
         assert 0 <= rows["Constant velocity"]["PDMS"] <= 100
 
 
