@@ -1,6 +1,8 @@
 """Unified driving dataset: conversion, schema, video I/O, window index and validation.
 
-This package never imports training code; commands that need the model import it lazily.
+Conversion, indexing and validation never import torch or training code; commands that need the model
+import it lazily, and `dawn_data.window_dataset` (the PyTorch view of the windows) is the one module
+built on torch and the training data helpers.
 """
 
 __version__ = "0.1.0"
