@@ -4,7 +4,9 @@ A pipeline file has a ``[data]`` table, one ``[model.*]`` table per module and o
 training stage. Every table maps onto a dataclass below; unknown keys and wrong types are refused with the
 offending key named. Keys that describe the data (clip length, image size, number of poses, pose interval)
 live only in ``[data]``: the module tables inherit them, and if a module table repeats one it must agree.
-Defaults are the paper's NAVSIM configuration, so a missing key means "as in the paper".
+Where the seed paper states a value, the default is that value (its NAVSIM configuration), so a missing key
+means "as in the paper"; where the paper is silent, the default is this toolkit's choice. The paper
+pipelines tag every key with which of the two it is (``tests/test_model_config.py`` checks the tags).
 """
 
 from __future__ import annotations
@@ -52,6 +54,9 @@ class ResamplerConfig:
     mlp_ratio: float = 4.0
     latent_dim: int = 1024  # width of the latent tokens z handed to the predictor and denoiser
     aux_planner: bool = True  # the stage-2 auxiliary diffusion planner head (same config as the denoiser)
+    # False: no resampler; the planner reads the dense encoder tokens and makes the proposal only (the
+    # seed's "backbone only" ablation row; rolling the world out over every dense token is not offered)
+    enabled: bool = True
 
     def __post_init__(self) -> None:
         _positive(self, "num_latents", "dim", "heads", "encoder_layers", "decoder_layers", "latent_dim")
@@ -85,7 +90,6 @@ class DenoiserConfig:
     mlp_ratio: float = 4.0
     qkv_bias: bool = True
     modes: int = 6  # trajectory hypotheses denoised jointly
-    refine_queries: int = 6  # distinct refinement-round queries; later rounds reuse the last one
     # mode anchors: each mode starts its solve from its own anchor trajectory (k-means centres of the
     # training futures, noised to the diffusion's truncation) and is trained towards the ground truth when
     # its anchor is the nearest; False: every mode starts from pure noise and is assigned winner-take-all
@@ -95,7 +99,7 @@ class DenoiserConfig:
     refine_start: Literal["anchors", "hypothesis"] = "anchors"
 
     def __post_init__(self) -> None:
-        _positive(self, "dim", "depth", "heads", "mlp_ratio", "modes", "refine_queries")
+        _positive(self, "dim", "depth", "heads", "mlp_ratio", "modes")
         _divisible(self, "dim", "heads")
 
 
@@ -166,19 +170,60 @@ class ConditioningConfig:
 
 @dataclass
 class InteractionConfig:
-    rounds: int = 4  # K: refinement rounds at inference
-    horizon_s: float = 4.0  # T_w: latent rollout horizon in seconds (0 = no rollout)
-    world_to_action: bool = True  # refinement sees the rolled-out world (ablation: False)
-    action_to_world: bool = True  # the rollout sees the action hypothesis (ablation: False)
+    """How world and action interact, at inference (``rounds``...) and in the stage-4 training forward.
+
+    The model is trained as configured here; inference may switch parts off (fewer rounds, a shorter
+    rollout, a coupling direction removed) but never on (see ``DAWN.interact``).
+    """
+
+    rounds: int = 4  # K: refinement rounds at inference (0 = the proposal only)
+    horizon_s: float = 4.0  # T_w: latent rollout horizon in seconds (0 = no rollout: the proposal only)
+    world_to_action: bool = True  # refinement reads the rolled-out world (False: the context z instead)
+    action_to_world: bool = True  # the rollout is conditioned on the action hypothesis (False: on nothing)
+    # False: "one rollout then one plan" (the seed's "w/o Int."): the world is rolled out once from the
+    # context without any action, and one plan is denoised from that rollout; there is no proposal a_0
+    # and no refinement. Needs rounds = train_rounds = 1 (the one plan) and horizon_s > 0.
+    interactive: bool = True
     rollout_modes: Literal["all", "best"] = "all"  # roll out one world per mode, or only for the top mode
-    train_rounds: int = 4  # R: refinement rounds of the stage-4 training forward
-    train_hypotheses: Literal["one_step", "solver"] = "one_step"  # how stage 4 forms a_r (see DAWN)
+    # R: refinement rounds of the stage-4 training forward; round r trains refinement query q_ref[r].
+    # Inference rounds k >= R reuse the last trained query q_ref[R-1] (the round R-1 refinement, repeated).
+    train_rounds: int = 4
+    # how stage 4 forms the hypothesis a_r handed to the next round: "solver", a full no-grad solve as at
+    # inference (the seed's Algorithm: a_r is the denoiser's output); "one_step", the detached prediction
+    # of the training step itself (cheaper, not in the paper)
+    train_hypotheses: Literal["one_step", "solver"] = "solver"
 
     def __post_init__(self) -> None:
         if self.rounds < 0 or self.train_rounds < 0:
             raise ValueError("rounds and train_rounds must be >= 0")
         if self.horizon_s < 0:
             raise ValueError(f"horizon_s = {self.horizon_s} must be >= 0")
+        if not self.interactive:
+            if self.rounds != 1 or self.train_rounds != 1:
+                raise ValueError(
+                    "interactive = false is one rollout then one plan: set rounds = 1 and train_rounds = 1"
+                )
+            if self.horizon_s == 0:
+                raise ValueError(
+                    "interactive = false plans from a rollout, so horizon_s must be > 0 "
+                    "(with no rollout the model is the proposal only: rounds = train_rounds = 0)"
+                )
+            if not (self.world_to_action and self.action_to_world):
+                raise ValueError("world_to_action / action_to_world are switches of the interactive loop")
+        elif self.horizon_s == 0 and self.train_rounds > 0:
+            raise ValueError(
+                "horizon_s = 0 (no rollout) is the proposal only: set train_rounds = 0 and rounds = 0"
+            )
+
+    @property
+    def refines(self) -> bool:
+        """Whether the model is trained with refinement rounds (and so may run them at inference)."""
+        return self.interactive and self.train_rounds > 0 and self.horizon_s > 0
+
+    @property
+    def uses_predictor(self) -> bool:
+        """Whether any trained path rolls the world out (else the predictor is not part of the model)."""
+        return not self.interactive or self.refines
 
 
 @dataclass
@@ -240,6 +285,17 @@ class ModelConfig:
                 f"interaction.horizon_s = {self.interaction.horizon_s} needs {round(steps)} future states, "
                 f"more than predictor.target_frames = {self.predictor.target_frames}"
             )
+        if not self.resampler.enabled and self.interaction.uses_predictor:
+            raise ValueError(
+                "without the resampler ([model.resampler] enabled = false) the planner reads the dense "
+                "encoder tokens and makes the proposal only: set [model.interaction] rounds = 0 and "
+                "train_rounds = 0"
+            )
+        if not self.interaction.uses_predictor and self.interaction.rounds > 0:
+            raise ValueError(
+                "a model trained without refinement (train_rounds = 0 or horizon_s = 0) has only its "
+                f"proposal: rounds = {self.interaction.rounds} must be 0"
+            )
         if self.conditioning.history_poses >= self.encoder.frames:
             raise ValueError(
                 f"conditioning.history_poses = {self.conditioning.history_poses} must be below the "
@@ -250,6 +306,14 @@ class ModelConfig:
     def rollout_steps(self) -> int:
         """Future latent states rolled out at the configured horizon T_w."""
         return round(self.interaction.horizon_s / self.trajectory.dt)
+
+    @property
+    def context_shape(self) -> tuple[int, int]:
+        """(tokens, width) of the context the planner reads: resampler latents z, or the dense encoder
+        tokens when there is no resampler."""
+        if self.resampler.enabled:
+            return self.resampler.num_latents, self.resampler.latent_dim
+        return self.encoder.num_tokens, self.encoder.dim
 
     def steps_for(self, horizon_s: float) -> int:
         """Future latent states for a rollout horizon in seconds (validated like ``horizon_s``)."""

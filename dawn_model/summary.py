@@ -28,21 +28,25 @@ def build_meta(cfg: ModelConfig) -> DAWN:
         return DAWN(cfg)
 
 
+def stage2_meta(model: DAWN) -> dict[str, nn.Module]:
+    """The stage-2-only modules of a (meta) model: the resampler's decoder and the auxiliary planner."""
+    if model.resampler is None:
+        return {}
+    from dawn_model.train.stage2 import ResamplerObjective
+
+    with torch.device("meta"):
+        return ResamplerObjective(model).stage_modules()
+
+
 def parameter_counts(model: DAWN) -> list[ModuleCount]:
     """One row per module, then the inference and training totals."""
     cfg = model.cfg
     enc, res, pred, den = cfg.encoder, cfg.resampler, cfg.predictor, cfg.denoiser
-    r = model.resampler
-    resampler_decoder = (
-        count(r.from_latent) + count(r.decoder) + count(r.dec_norm) + count(r.out_proj)
-        + r.latent_pos.numel() + r.dense_queries.numel()
-    )  # fmt: skip
-    resampler_encoder = count(r) - resampler_decoder
-    aux = count(getattr(model, "aux_denoiser", None)) + count(getattr(model, "aux_head", None))
-    inference = (
-        count(model.encoder) + resampler_encoder + count(model.conditioning) + count(model.predictor)
-        + count(model.denoiser) + count(model.action_head)
-    )  # fmt: skip
+    stage2 = stage2_meta(model)
+    resampler_encoder = count(model.resampler)
+    resampler_decoder = count(stage2.get("decoder"))
+    aux = count(stage2.get("aux_denoiser")) + count(stage2.get("aux_head"))
+    inference = count(model)
     return [
         ModuleCount(
             "encoder",
@@ -72,7 +76,7 @@ def parameter_counts(model: DAWN) -> list[ModuleCount]:
         ModuleCount(
             "total at inference", inference, "encoder, resampler encoder, conditioning, predictor, planner"
         ),
-        ModuleCount("total (all modules)", count(model)),
+        ModuleCount("total (all modules)", inference + resampler_decoder + aux),
         ModuleCount(
             "EMA teacher (training only)",
             count(model.encoder) + count(model.resampler),

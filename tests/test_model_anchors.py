@@ -11,6 +11,8 @@ import torch
 from dawn_model.config import DiffusionConfig, LossConfig
 from dawn_model.diffusion import Diffusion
 from dawn_model.losses import planning_loss
+from dawn_model.train.planning import PlanningTargets
+from dawn_model.train.stage4 import JointObjective
 from dawn_model.trajectory import kmeans_anchors
 from tests.test_model_support import inputs, one_torch_thread, tiny_model
 
@@ -103,8 +105,7 @@ def test_anchored_model_assigns_modes_by_anchor_and_starts_there() -> None:
     torch.testing.assert_close(model.anchors.double(), torch.stack(centres), atol=0.05, rtol=0)
     x = inputs(model, batch=3)
     gt = torch.stack(centres).float() + 0.3
-    valid = torch.ones(3, 4, dtype=torch.bool)
-    assert model.anchor_assignment(gt, valid).tolist() == [0, 1, 2]
+    assert PlanningTargets(model, gt, None).assigned.tolist() == [0, 1, 2]
     prior = model.mode_prior(3)
     torch.testing.assert_close(model.normalizer.denormalize(prior[0]), model.anchors)
     # an untrained head predicts the normalisation mean; with a near-zero start the solver's first steps
@@ -135,10 +136,11 @@ def test_anchored_stage4_classifier_learns_the_maneuver() -> None:
     command = torch.ones(n, dtype=torch.long)
     opt = torch.optim.AdamW(model.parameters(), lr=3e-3, weight_decay=0.0)
     gen = torch.Generator().manual_seed(0)
+    objective = JointObjective(model)
     model.train()
     for _ in range(150):
-        out = model(
-            4, z=z, ego_status=ego, command=command, trajectory=trajs, z_target=z_target, generator=gen
+        out = objective(
+            z=z, ego_status=ego, command=command, trajectory=trajs, z_target=z_target, generator=gen
         )
         opt.zero_grad()
         out["total"].backward()

@@ -90,7 +90,6 @@ dim = 32
 depth = 2
 heads = 2
 modes = 3
-refine_queries = 2
 [model.interaction]
 rounds = 3
 horizon_s = 1.5

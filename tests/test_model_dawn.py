@@ -1,4 +1,4 @@
-"""The DAWN interaction loop, its ablation switches, training forwards and saved weights."""
+"""The DAWN interaction loop, its inference-time switches, the trained variants' loops and saved weights."""
 
 from __future__ import annotations
 
@@ -71,11 +71,69 @@ def test_loop_runs_k_rounds_and_encodes_once(rounds: int) -> None:
     assert calls["denoiser"] == steps * (rounds + 1)
 
 
-def test_zero_horizon_means_no_rollout() -> None:
+def test_zero_horizon_means_the_proposal_only() -> None:
     model = tiny_model()
     calls = _count_calls(model)
     out = _plan(model, inputs(model), horizon_s=0.0)
-    assert calls["rollout"] == 0 and out.worlds == [] and calls["solve"] == model.cfg.interaction.rounds + 1
+    assert calls["rollout"] == 0 and out.worlds == [] and calls["solve"] == 1
+    torch.testing.assert_close(out.modes, _plan(model, inputs(model), rounds=0).modes)
+
+
+def test_switches_cannot_switch_on_untrained_parts() -> None:
+    model = tiny_model()  # trained (configured) with a 1.5 s rollout and both coupling directions
+    x = inputs(model)
+    with pytest.raises(ValueError, match="exceeds the 1.5 s"):
+        _plan(model, x, horizon_s=2.0)
+    cut = tiny_model(interaction={"world_to_action": False})
+    with pytest.raises(ValueError, match="trained without world -> action"):
+        _plan(cut, x, world_to_action=True)
+    proposal = tiny_model(interaction={"rounds": 0, "train_rounds": 0})
+    assert proposal.predictor is None and not proposal.denoiser.refinement
+    with pytest.raises(ValueError, match="proposal only"):
+        _plan(proposal, x, rounds=2)
+    assert _plan(proposal, x).worlds == []
+
+
+def test_rounds_beyond_the_trained_ones_repeat_the_last_trained_query() -> None:
+    model = tiny_model()  # R = 2 trained rounds, K = 3 at inference
+    assert model.denoiser.q_ref.shape[0] == model.cfg.interaction.train_rounds == 2
+    x = inputs(model)
+    z, c = model.encode(x["video"]), model.conditioning(x["ego_status"], x["command"])
+    d = model.denoiser
+    kv = d.project_memory(d.memory(c, context=z))
+    noisy, hyp = torch.randn(2, d.modes, d.poses, 3), torch.randn(2, d.modes, d.poses, 3)
+    t = torch.tensor([3, 3])
+    with torch.no_grad():
+        last, beyond, first = (d(noisy, t, c, kv, role, hyp) for role in (1, 2, 0))
+    torch.testing.assert_close(beyond, last, atol=0, rtol=0)
+    assert not torch.allclose(first, last)
+
+
+def test_one_rollout_then_one_plan() -> None:
+    model = tiny_model(interaction={"interactive": False, "rounds": 1, "train_rounds": 1})
+    assert not model.denoiser.refinement  # no refinement role, no a_0 fed anywhere
+    calls = _count_calls(model)
+    actions = []
+    rollout = model.predictor.rollout
+    model.predictor.rollout = lambda z, c, a, s: (actions.append(a), rollout(z, c, a, s))[1]
+    x = inputs(model)
+    out = _plan(model, x)
+    assert calls["rollout"] == 1 and calls["solve"] == 1 and actions == [None]
+    assert len(out.hypotheses) == 1 and len(out.worlds) == 1
+    assert out.worlds[0].shape[1] == model.cfg.rollout_steps
+    for bad in ({"rounds": 2}, {"rounds": 0}, {"horizon_s": 0.0}):
+        with pytest.raises(ValueError, match="exactly one round"):
+            _plan(model, x, **bad)
+
+
+def test_backbone_only_plans_from_the_dense_encoder_tokens() -> None:
+    model = tiny_model(resampler={"enabled": False}, interaction={"rounds": 0, "train_rounds": 0})
+    assert model.resampler is None and model.predictor is None
+    x = inputs(model)
+    z = model.encode(x["video"])
+    assert z.shape == (2, model.cfg.encoder.num_tokens, model.cfg.encoder.dim)
+    out = _plan(model, x)
+    assert out.trajectory.shape == (2, model.cfg.trajectory.poses, 3) and out.worlds == []
 
 
 def test_rounds_change_the_plan() -> None:
@@ -88,8 +146,10 @@ def test_rounds_change_the_plan() -> None:
 
 def test_no_action_to_world_gives_the_same_world_every_round() -> None:
     model = tiny_model()
+    calls = _count_calls(model)
     x = inputs(model)
     cut = _plan(model, x, action_to_world=False)
+    assert calls["rollout"] == 1  # the action-free world is rolled out once and serves every round
     for world in cut.worlds[1:]:
         torch.testing.assert_close(world, cut.worlds[0])
     full = _plan(model, x)
@@ -110,9 +170,11 @@ def test_no_world_to_action_ignores_the_rolled_out_world() -> None:
         finally:
             model.predictor.rollout = rollout
 
+    calls = _count_calls(model)
     cut_a = plan_with_world_offset(0.0, world_to_action=False)
     cut_b = plan_with_world_offset(3.0, world_to_action=False)
     torch.testing.assert_close(cut_a, cut_b, atol=0, rtol=0)
+    assert calls["rollout"] == 0  # nothing would read a rollout
     full_a, full_b = plan_with_world_offset(0.0), plan_with_world_offset(3.0)
     assert not torch.allclose(full_a, full_b, atol=1e-4)
 
@@ -179,104 +241,3 @@ def test_weights_of_another_configuration_are_refused(tmp_path: Path) -> None:
     (tmp_path / "junk.safetensors").write_bytes(b"not a tensor file")
     with pytest.raises(DawnDataError, match="not a readable safetensors"):
         load_weights(tiny_model(), tmp_path / "junk.safetensors")
-
-
-def test_stage4_loss_trains_predictor_and_denoiser() -> None:
-    model = tiny_model().train()
-    x = inputs(model)
-    z = model.encode(x["video"]).detach()
-    out = model(
-        4,
-        z=z,
-        ego_status=x["ego_status"],
-        command=x["command"],
-        trajectory=x["trajectory"],
-        z_target=x["z_target"],
-        generator=torch.Generator().manual_seed(0),
-    )
-    for key in ("total", "planning", "world", "classification", "regression", "velocity", "yaw"):
-        assert torch.isfinite(out[key]) and out[key].ndim == 0, key
-    assert float(out["world"].detach()) > 0
-    out["total"].backward()
-    for name in ("predictor", "denoiser", "action_head", "conditioning"):
-        grads = [p.grad for p in getattr(model, name).parameters() if p.requires_grad]
-        assert all(g is not None for g in grads), f"{name} has parameters without gradient"
-        assert sum(float(g.abs().sum()) for g in grads) > 0, name
-    assert all(p.grad is None for p in model.encoder.parameters())
-
-
-def test_stage4_with_solver_hypotheses_and_ablations() -> None:
-    model = tiny_model(interaction={"train_hypotheses": "solver", "action_to_world": False})
-    calls = _count_calls(model)
-    model.train()
-    x = inputs(model)
-    z = model.encode(x["video"]).detach()
-    out = model(
-        4,
-        z=z,
-        ego_status=x["ego_status"],
-        command=x["command"],
-        trajectory=x["trajectory"],
-        z_target=x["z_target"],
-    )
-    out["total"].backward()
-    rounds = model.cfg.interaction.train_rounds
-    assert calls["solve"] == rounds + 1 and calls["rollout"] == rounds
-    assert model.predictor.action_in.weight.grad is None  # no action -> world: actions never reach P
-
-
-def test_stage3_and_stage2_losses() -> None:
-    model = tiny_model().train()
-    x = inputs(model)
-    z = model.encode(x["video"]).detach()
-    free = model(3, z=z, ego_status=x["ego_status"], command=x["command"], z_target=x["z_target"])
-    acted = model(
-        3,
-        z=z,
-        ego_status=x["ego_status"],
-        command=x["command"],
-        z_target=x["z_target"],
-        trajectory=x["trajectory"],
-    )
-    assert float(free["world"].detach()) > 0 and not torch.isclose(free["world"], acted["world"])
-    dense = model.encoder(x["video"]).detach()
-    s2 = model(2, dense=dense, ego_status=x["ego_status"], command=x["command"], trajectory=x["trajectory"])
-    s2["total"].backward()
-    assert float(s2["reconstruction"].detach()) > 0 and torch.isfinite(s2["aux_planning"])
-    assert model.aux_denoiser.q_prop.grad is not None and model.resampler.latents.grad is not None
-    assert model.denoiser.q_prop.grad is None  # the main planner is not part of stage 2
-
-
-def test_tiny_model_overfits_one_batch() -> None:
-    """From random clips to their random trajectories, end to end through the encoder, in seconds."""
-    model = tiny_model(perturb=False, interaction={"train_rounds": 1, "horizon_s": 1.0, "rounds": 1})
-    x = inputs(model, batch=4, seed=5)
-    model.normalizer.fit(torch.cat([x["trajectory"]] * 2))
-    steps = 300
-    opt = torch.optim.AdamW(model.parameters(), lr=5e-3, weight_decay=0.0)
-    schedule = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=5e-3, total_steps=steps, pct_start=0.1)
-    gen = torch.Generator().manual_seed(0)
-    model.train()
-    regression = []
-    for _ in range(steps):
-        z = model.encode(x["video"])
-        out = model(
-            4,
-            z=z,
-            ego_status=x["ego_status"],
-            command=x["command"],
-            trajectory=x["trajectory"],
-            z_target=x["z_target"],
-            generator=gen,
-        )
-        opt.zero_grad()
-        out["total"].backward()
-        opt.step()
-        schedule.step()
-        regression.append(float(out["regression"].detach()))
-    start, end = sum(regression[:20]) / 20, sum(regression[-20:]) / 20  # metres, winner mode
-    assert end < 0.08 * start and end < 0.15, f"regression went from {start:.3f} m to {end:.3f} m"
-    model.eval()
-    plan = _plan(model, x)
-    l2 = (plan.trajectory[..., :2] - x["trajectory"][..., :2]).norm(dim=-1).mean()
-    assert float(l2) < 0.25, f"sampled plans miss the memorised trajectories by {float(l2):.3f} m"

@@ -11,7 +11,7 @@ from dawn_model.config import ConditioningConfig, PredictorConfig, ResamplerConf
 from dawn_model.modules.conditioning import ConditionEncoder
 from dawn_model.modules.denoiser import PROPOSAL, DiTBlock
 from dawn_model.modules.predictor import WorldPredictor
-from dawn_model.modules.resampler import AutoEncoderResampler
+from dawn_model.modules.resampler import AutoEncoderResampler, ResamplerDecoder
 from tests.test_model_support import one_torch_thread, tiny_model
 
 
@@ -24,10 +24,13 @@ def _one_thread() -> Iterator[None]:
 def test_resampler_shapes_and_token_count() -> None:
     cfg = ResamplerConfig(num_latents=5, dim=32, heads=4, encoder_layers=2, decoder_layers=1, latent_dim=12)
     res = AutoEncoderResampler(cfg, in_dim=20, num_tokens=30)
+    decoder = ResamplerDecoder(cfg, in_dim=20, num_tokens=30)
     dense = torch.randn(3, 30, 20)
-    z, recon = res(dense)
+    z = res(dense)
+    recon = decoder(z)
     assert z.shape == (3, 5, 12) and recon.shape == (3, 30, 20)
-    assert len(res.encoder) == 2 and len(res.decoder) == 1
+    assert len(res.encoder) == 2 and len(decoder.decoder) == 1
+    assert not any(k.startswith(("decoder.", "dense_queries")) for k in res.state_dict())  # inference half
     try:
         res.encode(torch.randn(3, 31, 20))
     except ValueError as e:

@@ -25,7 +25,7 @@ TINY: dict[str, Any] = {
             "latent_dim": 24,
         },
         "predictor": {"dim": 32, "depth": 2, "heads": 2, "checkpointing": False},
-        "denoiser": {"dim": 32, "depth": 2, "heads": 2, "modes": 3, "refine_queries": 2},
+        "denoiser": {"dim": 32, "depth": 2, "heads": 2, "modes": 3},
         "interaction": {"rounds": 3, "horizon_s": 1.5, "train_rounds": 2},
         "trajectory": {"mean": [2.0, 0.0, 0.0], "std": [2.0, 1.0, 0.2]},
     },

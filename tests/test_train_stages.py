@@ -60,8 +60,12 @@ def test_stage2_resampler_loss_falls_with_teacher_resampler(stage1_run, stage2_r
     assert first_last_ratio(stage2_run, "reconstruction") < 0.8
     s1, s2 = _weights(stage1_run), _weights(stage2_run)
     assert not _changed(s1, s2, "encoder.")  # the encoder is frozen in stage 2
-    assert _changed(s1, s2, "resampler.") and _changed(s1, s2, "aux_denoiser.")
+    assert _changed(s1, s2, "resampler.")
     assert not _changed(s1, s2, "predictor.") and not _changed(s1, s2, "denoiser.")
+    # the decoder and the auxiliary planner are stage-2 modules: in the checkpoint's extra state only
+    assert not any(k.startswith(("aux_", "decoder.")) for k in s2)
+    extra = ckpt.read_tensors(ckpt.resolve_checkpoint(stage2_run), ckpt.EXTRA_FILE)
+    assert {k.split(".")[0] for k in extra} == {"decoder", "aux_denoiser", "aux_head"}
     t1 = ckpt.read_tensors(ckpt.resolve_checkpoint(stage1_run), ckpt.TEACHER_FILE)
     t2 = ckpt.read_tensors(ckpt.resolve_checkpoint(stage2_run), ckpt.TEACHER_FILE)
     assert all(torch.equal(t1[k], t2[k]) for k in t1)  # the stage-1 teacher encoder is carried unchanged

@@ -5,6 +5,10 @@ noisy pose plus a pose-time embedding, a mode embedding and a role query (the pr
 query of refinement round r); in refinement it also carries the embedding of the previous action
 hypothesis a_r at that pose (the "source" of the round). Weights are shared across roles.
 
+There is one refinement query per trained round (``refine_queries`` = the stage-4 training rounds R), so
+every query the loop can use has been trained: round r >= R reuses the last one, q_ref[R - 1]. The
+memory's per-step time embeddings likewise cover exactly the trained rollout steps.
+
 Each block applies 9-way adaLN-Zero: the conditioning vector (timestep + ego status / command) yields
 shift, scale and gate for the self-attention over all M*H tokens, the cross-attention to the memory
 (condition tokens and latent world tokens: the context z for the proposal, the rolled-out world z_fut in
@@ -83,7 +87,7 @@ class ActionDenoiser(nn.Module):
         num_latents: int,
         cond_dim: int,
         future_steps: int,
-        refinement: bool = True,
+        refine_queries: int,
     ) -> None:
         super().__init__()
         self.cfg = cfg
@@ -97,16 +101,17 @@ class ActionDenoiser(nn.Module):
         self.pose_pos = nn.Parameter(torch.zeros(1, 1, poses, d))
         self.mode_embed = nn.Parameter(torch.zeros(1, cfg.modes, 1, d))
         self.q_prop = nn.Parameter(torch.zeros(1, 1, poses, d))
-        self.refinement = refinement
-        if refinement:
-            self.q_ref = nn.Parameter(torch.zeros(cfg.refine_queries, 1, 1, poses, d))
+        self.refinement = refine_queries > 0
+        if self.refinement:
+            self.q_ref = nn.Parameter(torch.zeros(refine_queries, 1, 1, poses, d))
             self.hypothesis_in = MLP(3, d, d)
         # memory tokens
         self.cond_in = nn.Linear(cond_dim, d)
         self.latent_in = nn.Linear(latent_dim, d)
         self.source = nn.Parameter(torch.zeros(3, d))
         self.slot = nn.Parameter(torch.zeros(num_latents, d))
-        # per-step time embedding of rolled-out worlds (a planner that only reads the context has none)
+        # per-step time embedding of rolled-out worlds, one per trained rollout step (a planner that only
+        # reads the context has none)
         self.future_time = nn.Parameter(torch.zeros(future_steps, 1, d)) if future_steps else None
         self.memory_norm = nn.LayerNorm(d)
         # conditioning vector
@@ -186,6 +191,7 @@ class ActionDenoiser(nn.Module):
         """x_t (B, M, H, 3) noisy normalised trajectories, t (B,) timesteps, c (B, Nc, cond_dim).
 
         role: PROPOSAL or refinement round r >= 0; hypothesis (B, M, H, 3) is a_r, required in refinement.
+        Round r reads query q_ref[min(r, R - 1)]: rounds beyond the trained ones repeat the last.
         Returns the action states (B, M, H, dim).
         """
         b, m, h, _ = x_t.shape

@@ -4,7 +4,8 @@ Encoder: ``num_latents`` learnable queries read the dense tokens (plus a learnab
 through ``encoder_layers`` blocks of cross-attention, self-attention among the latents and an MLP; the
 result, projected to ``latent_dim``, is the latent world z. Decoder: one learnable query per dense token
 position reads z back through ``decoder_layers`` blocks of the same kind and reconstructs the dense
-tokens; it is only needed for the stage-2 reconstruction loss. No dropout anywhere.
+tokens; it is only needed for the stage-2 reconstruction loss, so it is a module of its own that the
+inference model does not hold. No dropout anywhere.
 """
 
 from __future__ import annotations
@@ -36,14 +37,17 @@ class ResamplerBlock(nn.Module):
 
 
 class AutoEncoderResampler(nn.Module):
-    """Dense tokens (B, N, in_dim) <-> latent world tokens z (B, num_latents, latent_dim)."""
+    """R: dense tokens (B, N, in_dim) -> latent world tokens z (B, num_latents, latent_dim).
+
+    The encoder half of the auto-encoder, the part inference runs; its decoder (``ResamplerDecoder``)
+    exists only while stage 2 trains it.
+    """
 
     def __init__(self, cfg: ResamplerConfig, in_dim: int, num_tokens: int) -> None:
         super().__init__()
         self.cfg = cfg
         self.num_tokens = num_tokens
         d = cfg.dim
-        # encoder
         self.in_proj = nn.Linear(in_dim, d)
         self.dense_pos = nn.Parameter(torch.zeros(1, num_tokens, d))
         self.latents = nn.Parameter(torch.zeros(1, cfg.num_latents, d))
@@ -52,25 +56,7 @@ class AutoEncoderResampler(nn.Module):
         )
         self.norm = nn.LayerNorm(d)
         self.to_latent = nn.Linear(d, cfg.latent_dim)
-        # decoder
-        self.from_latent = nn.Linear(cfg.latent_dim, d)
-        self.latent_pos = nn.Parameter(torch.zeros(1, cfg.num_latents, d))
-        self.dense_queries = nn.Parameter(torch.zeros(1, num_tokens, d))
-        self.decoder = nn.ModuleList(
-            [ResamplerBlock(d, cfg.heads, cfg.mlp_ratio) for _ in range(cfg.decoder_layers)]
-        )
-        self.dec_norm = nn.LayerNorm(d)
-        self.out_proj = nn.Linear(d, in_dim)
-        self._init_weights()
-
-    def _init_weights(self) -> None:
-        for m in self.modules():
-            if isinstance(m, nn.Linear):
-                nn.init.trunc_normal_(m.weight, std=0.02)
-                if m.bias is not None:
-                    nn.init.zeros_(m.bias)
-        for p in (self.dense_pos, self.latents, self.latent_pos, self.dense_queries):
-            nn.init.trunc_normal_(p, std=0.02)
+        _init_weights(self, (self.dense_pos, self.latents))
 
     def encode(self, dense: Tensor) -> Tensor:
         """dense (B, N, in_dim) -> z (B, num_latents, latent_dim)."""
@@ -84,15 +70,40 @@ class AutoEncoderResampler(nn.Module):
             x = block(x, context)
         return self.to_latent(self.norm(x))
 
-    def decode(self, z: Tensor) -> Tensor:
-        """z (B, num_latents, latent_dim) -> reconstructed dense tokens (B, N, in_dim)."""
+    def forward(self, dense: Tensor) -> Tensor:
+        return self.encode(dense)
+
+
+class ResamplerDecoder(nn.Module):
+    """z (B, num_latents, latent_dim) -> reconstructed dense tokens (B, N, in_dim): one learnable query per
+    dense token position reads z back. Stage 2's reconstruction loss is its only use."""
+
+    def __init__(self, cfg: ResamplerConfig, in_dim: int, num_tokens: int) -> None:
+        super().__init__()
+        d = cfg.dim
+        self.from_latent = nn.Linear(cfg.latent_dim, d)
+        self.latent_pos = nn.Parameter(torch.zeros(1, cfg.num_latents, d))
+        self.dense_queries = nn.Parameter(torch.zeros(1, num_tokens, d))
+        self.decoder = nn.ModuleList(
+            [ResamplerBlock(d, cfg.heads, cfg.mlp_ratio) for _ in range(cfg.decoder_layers)]
+        )
+        self.dec_norm = nn.LayerNorm(d)
+        self.out_proj = nn.Linear(d, in_dim)
+        _init_weights(self, (self.latent_pos, self.dense_queries))
+
+    def forward(self, z: Tensor) -> Tensor:
         context = self.from_latent(z) + self.latent_pos  # (B, Nz, dim)
         x = self.dense_queries.expand(z.shape[0], -1, -1)
         for block in self.decoder:
             x = block(x, context)
         return self.out_proj(self.dec_norm(x))
 
-    def forward(self, dense: Tensor) -> tuple[Tensor, Tensor]:
-        """dense (B, N, in_dim) -> (z (B, Nz, latent_dim), reconstruction (B, N, in_dim))."""
-        z = self.encode(dense)
-        return z, self.decode(z)
+
+def _init_weights(module: nn.Module, embeddings: tuple[nn.Parameter, ...]) -> None:
+    for m in module.modules():
+        if isinstance(m, nn.Linear):
+            nn.init.trunc_normal_(m.weight, std=0.02)
+            if m.bias is not None:
+                nn.init.zeros_(m.bias)
+    for p in embeddings:
+        nn.init.trunc_normal_(p, std=0.02)

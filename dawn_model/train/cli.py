@@ -29,26 +29,32 @@ def build_task(
     workers: int,
     split: str,
     stride: int | None = None,
+    init_encoder: str | None = None,
 ):
-    """The Task of a stage from the command's inputs."""
-    if stage == 1:
-        from dawn_model.train.stage1 import Stage1Task
+    """The Task of a stage (found in the stage registry) from the command's inputs."""
+    from dawn_model.train.stages import stage as find_stage
 
-        if data is None:
-            raise DawnDataError(None, "stage 1 pretrains on video: pass --data DATASET")
-        if cache is not None:
-            raise DawnDataError(cache, "stage 1 reads video, not a latent cache")
-        return Stage1Task(pipeline, data, init=init, split=split, num_workers=workers, stride=stride)
-    from dawn_model.train.stage2 import Stage2Task
-    from dawn_model.train.stage3 import Stage3Task
-    from dawn_model.train.stage4 import Stage4Task
-
-    cls = {2: Stage2Task, 3: Stage3Task, 4: Stage4Task}[stage]
-    if cache is not None and stride is not None:
+    if init_encoder is not None and stage != 1:
+        raise DawnDataError(
+            None,
+            "--init-encoder starts stage 1; to skip stage 1, build the encoder cache with "
+            "`dawn-data cache-latents --init-encoder ...` and train stage 2 on it",
+        )
+    if stage != 1 and cache is not None and stride is not None:
         raise DawnDataError(
             cache, "a cache holds the windows it was built on; --stride applies to --data only"
         )
-    return cls(pipeline, data=data, cache=cache, init=init, split=split, num_workers=workers, stride=stride)
+    extra = {"init_encoder": init_encoder} if stage == 1 else {}
+    return find_stage(stage).task_class()(
+        pipeline,
+        data=data,
+        cache=cache,
+        init=init,
+        split=split,
+        num_workers=workers,
+        stride=stride,
+        **extra,
+    )
 
 
 def train(
@@ -68,6 +74,12 @@ def train(
         None,
         "--init",
         help="Checkpoint or run to start from (stage 4: the stage-3 run; default: the cache's).",
+    ),
+    init_encoder: Optional[str] = typer.Option(
+        None,
+        "--init-encoder",
+        help="Stage 1: start student and EMA teacher from V-JEPA 2 weights: a Hugging Face VJEPA2Model "
+        "folder, an official .pt (encoder / target_encoder) or a Hub id (fetched when online).",
     ),
     max_steps: Optional[int] = typer.Option(None, "--max-steps", min=1, help="Stop after this many steps."),
     checkpoint_every: Optional[int] = typer.Option(
@@ -98,6 +110,7 @@ def train(
             device,
             split,
             stride,
+            init_encoder,
         )
     except DawnDataError as e:
         _fail(str(e))
@@ -120,24 +133,29 @@ def run_stage(
     device: str | None = None,
     split: str = "train",
     stride: int | None = None,
+    init_encoder: str | None = None,
 ) -> str | None:
-    """Train a stage; returns the summary line on the main rank."""
-    from dawn_model.config import load_pipeline
+    """Train a stage; returns the summary line on the main rank. ``pipeline``: a TOML path or a
+    ``PipelineConfig`` (the trained ablations build one per variant)."""
+    from dawn_model.config import PipelineConfig, load_pipeline
     from dawn_model.train.distributed import init_distributed, shutdown
     from dawn_model.train.loop import LoopOptions, run_training
 
-    cfg = load_pipeline(pipeline)
+    if isinstance(pipeline, PipelineConfig):
+        cfg, source = pipeline, {"pipeline_name": pipeline.name}
+    else:
+        cfg, source = load_pipeline(pipeline), {"pipeline_file": str(Path(pipeline).resolve())}
     out = out or Path("runs") / f"{cfg.name}-stage{stage}"
     env = init_distributed(device)
     try:
-        task = build_task(stage, cfg, data, cache, init, workers, split, stride)
+        task = build_task(stage, cfg, data, cache, init, workers, split, stride, init_encoder)
         opts = LoopOptions(
             run=out,
             resume=resume,
             max_steps=max_steps,
             checkpoint_every=checkpoint_every,
             keep_checkpoints=keep,
-            extra_run_info={"pipeline_file": str(Path(pipeline).resolve())},
+            extra_run_info=source,
         )
         result = run_training(task, cfg, cfg.stage(stage), env, opts)
     finally:

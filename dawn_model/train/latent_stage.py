@@ -1,5 +1,5 @@
 """What stages 2, 3 and 4 share: latents from a cache (or computed online), the parent checkpoint, the
-training windows with their targets, and the DAWN forward of the stage.
+training windows with their targets. Each stage adds its objective (the module the optimiser sees).
 
 The parent is the checkpoint the latents were made with (the cache manifest names it and its sha256 is
 checked), or ``--init``. Online mode (``--data`` without ``--cache``) encodes the windows' frames on the
@@ -13,13 +13,12 @@ from pathlib import Path
 from typing import Any
 
 import torch
-from torch import Tensor, nn
+from torch import Tensor
 
 from dawn_data.dataset import Dataset
 from dawn_data.errors import DawnDataError
 from dawn_data.latent_cache import LatentCache
-from dawn_model.config import PipelineConfig
-from dawn_model.dawn import DAWN
+from dawn_model.config import ModelConfig, PipelineConfig
 from dawn_model.train.distributed import DistEnv
 from dawn_model.train.latent_data import CachedWindows, OnlineWindows, collate_arrays, to_device
 from dawn_model.train.latents import LatentModels
@@ -31,21 +30,15 @@ from dawn_model.train.windows import find_windows, select_split, window_targets
 TARGET_KEYS = ("ego_status", "command", "trajectory")
 
 
-class StageForward(nn.Module):
-    """The module DDP wraps: ``forward(**batch)`` is ``DAWN.forward(stage, **batch)``."""
-
-    def __init__(self, model: DAWN, stage: int) -> None:
-        super().__init__()
-        self.model = model
-        self.stage = stage
-
-    def forward(self, **batch: Any) -> dict[str, Tensor]:
-        return self.model(self.stage, **batch)
-
-
 class LatentStageTask(Task):
     level: str  # cache level the stage reads: "encoder" or "resampler"
     arrays: tuple[str, ...]
+    inherits: tuple[str, ...]  # DAWN modules loaded from the parent; the others start initialised
+
+    @staticmethod
+    def trains(cfg: ModelConfig) -> tuple[str, ...]:
+        """The DAWN modules the stage optimises (every other one is frozen)."""
+        raise NotImplementedError
 
     def __init__(
         self,
@@ -80,7 +73,7 @@ class LatentStageTask(Task):
         self.parent = Parent(parent)
         self.check_parent()
         self.model = build_model(pipeline, cfg.seed)
-        self.parent.load_into(self.model)
+        self.parent.load_into(self.model, self.inherits)
         self.teacher_tensors = dict(self.parent.teacher)
 
         history, future = pipeline.data.history, pipeline.data.future
@@ -100,12 +93,11 @@ class LatentStageTask(Task):
             self.dataset = CachedWindows(self.cache, positions, self.targets, self.arrays)
             self.latents: LatentModels | None = None
         else:
-            clips = WindowClips(ds, windows, history, future if self.level == "resampler" else 0)
+            clips = WindowClips(ds, windows, history, future if "z_target" in self.arrays else 0)
             self.dataset = OnlineWindows(clips, self.targets)
             self.latents = self.online_models(precision or cfg.precision)
         self.collate = collate_arrays
         self.num_workers = num_workers
-        self.train_module = StageForward(self.model, self.stage)
 
     # hooks of the concrete stages ------------------------------------------------------------------------
     def check_parent(self) -> None:
@@ -124,23 +116,25 @@ class LatentStageTask(Task):
 
     # shared ----------------------------------------------------------------------------------------------
     def check_shapes(self) -> None:
+        """The cached arrays this stage reads have the shapes the pipeline's model expects."""
         res, enc = self.pipeline.model.resampler, self.pipeline.model.encoder
-        want = {"dense": (enc.num_tokens, enc.dim), "z": (res.num_latents, res.latent_dim)}
-        for name, shape in self.cache.shapes.items():
-            expected = want.get(name)
-            if name == "z_target":
-                expected = (shape[0], res.num_latents, res.latent_dim)
-                if shape[0] < self.pipeline.model.rollout_steps:
-                    raise DawnDataError(
-                        self.cache.path,
-                        f"z_target holds {shape[0]} future frames; the rollout "
-                        f"horizon needs {self.pipeline.model.rollout_steps}",
-                    )
-            if expected is not None and tuple(shape) != tuple(expected):
+        steps = self.pipeline.model.rollout_steps
+        for name in self.arrays:
+            shape = tuple(self.cache.shapes[name])
+            expected = {
+                "dense": (enc.num_tokens, enc.dim),
+                "z": (res.num_latents, res.latent_dim),
+                "z_target": (shape[0], res.num_latents, res.latent_dim),
+            }[name]
+            if name == "z_target" and shape[0] < steps:
                 raise DawnDataError(
                     self.cache.path,
-                    f"{name} has shape {tuple(shape)} per window, the pipeline's "
-                    f"model expects {tuple(expected)}",
+                    f"z_target holds {shape[0]} future frames; the rollout horizon needs {steps}",
+                )
+            if shape != expected:
+                raise DawnDataError(
+                    self.cache.path,
+                    f"{name} has shape {shape} per window, the pipeline's model expects {expected}",
                 )
 
     def online_models(self, precision: str) -> LatentModels:

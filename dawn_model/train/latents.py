@@ -81,6 +81,8 @@ class LatentModels:
         if level == "encoder":
             return {"dense": self.dense(video[:, :, :history])}
         future = video.shape[2] - history
+        if future == 0:  # no future frames given: the context alone
+            return {"z": self.context(video[:, :, :history])}
         b = video.shape[0]
         clips = torch.stack([video[:, :, f + 1 : f + 1 + history] for f in range(future)], dim=1)
         z_target = self.target(clips.flatten(0, 1)).unflatten(0, (b, future))  # (B, F, Nz, D)

@@ -7,6 +7,7 @@ from pathlib import Path
 from typing import Any
 
 import torch
+from safetensors.torch import load_file
 from torch import Tensor, nn
 
 from dawn_data.errors import DawnDataError
@@ -23,22 +24,44 @@ def build_model(pipeline: PipelineConfig, seed: int) -> DAWN:
     return DAWN(pipeline.model)
 
 
-def _comparable(cfg: ModelConfig) -> dict[str, Any]:
+# config sections that shape each top-level module of DAWN
+_SECTIONS = {
+    "encoder": ("encoder",),
+    "resampler": ("resampler",),
+    "conditioning": ("conditioning",),
+    "predictor": ("predictor",),
+    "denoiser": ("denoiser", "trajectory"),
+    "action_head": ("denoiser",),
+}
+# keys that do not change any tensor of the module (runtime switches, stage-2-only parts)
+_NOT_WEIGHTS = {
+    "encoder": ("checkpointing",),
+    "predictor": ("checkpointing",),
+    "denoiser": ("refine_start",),
+    "resampler": ("aux_planner", "decoder_layers"),
+}
+
+
+def _comparable(cfg: ModelConfig, modules: tuple[str, ...] | None) -> dict[str, Any]:
     d = to_dict(cfg)
-    # runtime switches that do not change any tensor
-    for section, key in (("encoder", "checkpointing"), ("predictor", "checkpointing")):
-        d[section].pop(key, None)
-    d["denoiser"].pop("refine_start", None)  # where a solve starts, not a weight
-    d.pop("interaction", None)
-    d.pop("loss", None)
-    d.pop("diffusion", None)
-    return d
+    sections = set(d) if modules is None else {s for m in modules for s in _SECTIONS.get(m, ())}
+    sections -= {"interaction", "loss", "diffusion"}  # shapes that depend on them are checked on load
+    out = {}
+    for name in sorted(sections):
+        section = dict(d[name])
+        for key in _NOT_WEIGHTS.get(name, ()):
+            section.pop(key, None)
+        out[name] = section
+    return out
 
 
-def check_same_architecture(directory: Path, stored: ModelConfig | None, wanted: ModelConfig) -> None:
+def check_same_architecture(
+    directory: Path, stored: ModelConfig | None, wanted: ModelConfig, modules: tuple[str, ...] | None = None
+) -> None:
+    """Refuse a parent whose configuration of ``modules`` (None: all) differs from the pipeline's."""
     if stored is None:
         return
-    a, b = _comparable(stored), _comparable(wanted)
+    a, b = _comparable(stored, modules), _comparable(wanted, modules)
     if a != b:
         diffs = [
             f"{sec}.{k}: checkpoint {a[sec].get(k)!r} vs pipeline {b[sec].get(k)!r}"
@@ -69,12 +92,36 @@ class Parent:
     def __bool__(self) -> bool:
         return self.path is not None
 
-    def load_into(self, model: DAWN) -> None:
+    def load_into(self, model: DAWN, modules: tuple[str, ...] | None = None) -> None:
+        """Load the parent's weights into ``model``: all of them (``modules`` None, strict), or only the
+        named top-level modules that ``model`` has (the modules a stage inherits; the rest keep their
+        initialisation). A named module the parent lacks is refused."""
         if self.path is None:
             return
         weights = self.path / ckpt.MODEL_FILE
-        check_same_architecture(self.path, read_config(weights), model.cfg)
-        load_weights(model, weights)
+        if modules is not None:
+            modules = tuple(m for m in modules if getattr(model, m, None) is not None)
+        check_same_architecture(self.path, read_config(weights), model.cfg, modules)
+        if modules is None:
+            load_weights(model, weights)
+            return
+        tensors = load_file(str(weights))
+        for name in modules:
+            part = {k[len(name) + 1 :]: v for k, v in tensors.items() if k.startswith(name + ".")}
+            if not part:
+                raise DawnDataError(self.path, f"holds no {name} weights for this stage to start from")
+            module = getattr(model, name)
+            own = module.state_dict()
+            wrong = [k for k in part if k in own and own[k].shape != part[k].shape]
+            missing, unexpected = sorted(set(own) - set(part)), sorted(set(part) - set(own))
+            if wrong or missing or unexpected:
+                example = (wrong or missing or unexpected)[0]
+                raise DawnDataError(weights, f"{name} weights do not fit the model (e.g. {name}.{example})")
+            module.load_state_dict(part)
+        for key in ("normalizer.mean", "normalizer.std", "anchors"):  # fitted statistics travel too
+            target = model.state_dict().get(key)
+            if key in tensors and target is not None and target.shape == tensors[key].shape:
+                target.copy_(tensors[key])
 
     def teacher_part(self, prefix: str) -> dict[str, Tensor]:
         """The teacher tensors under ``prefix.`` with the prefix removed."""

@@ -1,4 +1,4 @@
-"""Optimisation schedules of DESIGN section 7: learning-rate warm-up then cosine, weight decay, EMA momentum.
+"""Optimisation schedules: learning-rate warm-up then cosine, weight decay, EMA momentum.
 
 The learning rate rises linearly from ``lr_start`` (5e-5) to the peak ``lr`` (1e-4) over the warm-up epochs,
 then follows a half cosine down to ``lr_final`` at the last step. Weight decay (0.04) is constant and

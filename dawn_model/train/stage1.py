@@ -8,6 +8,10 @@ follows the student by EMA after every step.
 
 Masks are drawn for the global batch from (seed, step) and each rank takes its rows, so a DDP run sees
 the masks a single process with the same global batch would.
+
+``init_encoder`` starts from pretrained V-JEPA 2 weights (``dawn_model.train.pretrained``): the student
+from them, and the EMA teacher from them too (from ``target_encoder`` of an official checkpoint), so the
+first step's targets are the pretrained model's features.
 """
 
 from __future__ import annotations
@@ -20,7 +24,8 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from dawn_data.dataset import Dataset
-from dawn_model.config import PipelineConfig
+from dawn_data.errors import DawnDataError
+from dawn_model.config import ModelConfig, PipelineConfig
 from dawn_model.ema import ema_update
 from dawn_model.modules.encoder import VJEPA2Encoder
 from dawn_model.train.distributed import DistEnv
@@ -28,8 +33,10 @@ from dawn_model.train.jepa_predictor import JepaPredictor, predictor_config_for
 from dawn_model.train.lineage import Parent, build_model, freeze_all_but, prefixed, teacher_from
 from dawn_model.train.loop import Task
 from dawn_model.train.masks import VJEPA2_MASKS, BlockMaskSpec, multiblock_masks, step_rng
+from dawn_model.train.pretrained import read_pretrained
 from dawn_model.train.video_data import WindowClips, clip_tensor, collate_clips
 from dawn_model.train.windows import find_windows, select_split
+from dawn_model.weights import load_encoder_weights
 
 MASK_STREAM = 1
 
@@ -68,16 +75,30 @@ class JepaObjective(nn.Module):
 class Stage1Task(Task):
     stage = 1
 
+    @staticmethod
+    def trains(cfg: ModelConfig) -> tuple[str, ...]:
+        return ("encoder",)
+
     def __init__(
         self,
         pipeline: PipelineConfig,
-        data: str | Path,
+        data: str | Path | None = None,
+        cache: str | Path | None = None,
         init: str | Path | None = None,
+        init_encoder: str | Path | None = None,
         split: str | None = "train",
         num_workers: int = 2,
         mask_specs: tuple[BlockMaskSpec, ...] = VJEPA2_MASKS,
         stride: int | None = None,
     ) -> None:
+        if data is None:
+            raise DawnDataError(None, "stage 1 pretrains on video: pass --data DATASET")
+        if cache is not None:
+            raise DawnDataError(cache, "stage 1 reads video, not a latent cache")
+        if init is not None and init_encoder is not None:
+            raise DawnDataError(
+                init_encoder, "give --init (a DAWN checkpoint) or --init-encoder (V-JEPA 2 weights), not both"
+            )
         cfg = pipeline.stage1
         self.dataset_root = Path(data)
         dataset = Dataset(data)
@@ -89,7 +110,13 @@ class Stage1Task(Task):
         self.parent = Parent(init)
         self.parent.load_into(self.model)
         enc = self.model.encoder
-        self.teacher = teacher_from(enc, self.parent.teacher_part("encoder"), self.parent.path, "encoder")
+        self.pretrained: dict[str, Any] | None = None
+        teacher_weights = self.parent.teacher_part("encoder")
+        if init_encoder is not None:
+            weights = read_pretrained(init_encoder, pipeline.model.encoder)
+            load_encoder_weights(enc, weights.student, init_encoder)
+            teacher_weights, self.pretrained = weights.teacher, weights.source
+        self.teacher = teacher_from(enc, teacher_weights, self.parent.path or init_encoder, "encoder")
         # a parent's teacher resampler (if any) is kept as it is, so later stages find it
         self.carried_teacher = {k: v for k, v in self.parent.teacher.items() if not k.startswith("encoder.")}
         torch.manual_seed(cfg.seed + 1)
@@ -154,6 +181,7 @@ class Stage1Task(Task):
                 "windows": self.windows.height,
             },
             "parent": self.parent.record(),
+            "pretrained": self.pretrained,
             "jepa_predictor": vars(self.predictor.cfg),
         }
 

@@ -1,11 +1,12 @@
 """Stage 2: the Auto-Encoder Resampler on dense encoder tokens, with its teacher by EMA.
 
-Loss (``DAWN.stage2_loss``): reconstruction of the dense tokens from the latent bottleneck z plus the
-auxiliary diffusion planner on z (one denoising step of the noised ground-truth trajectory), which keeps
-the bottleneck action-relevant. Trained: the resampler, the auxiliary planner and the condition encoder;
-the encoder is frozen (its tokens come from the cache). The teacher resampler follows by EMA; the parent's
-teacher encoder is carried through unchanged, so the stage-2 checkpoint holds everything a
-resampler-level cache needs.
+Objective (``ResamplerObjective``): reconstruction of the dense tokens from the latent bottleneck z by the
+resampler's decoder, plus the auxiliary diffusion planner on z (one denoising step of the noised ground-truth
+trajectory), which keeps the bottleneck action-relevant. Decoder and auxiliary planner exist only in this
+stage: they are saved with the stage's checkpoints (``extra.safetensors``), not in the DAWN model. Trained:
+the resampler, its decoder, the auxiliary planner and the condition encoder; the encoder is frozen (its
+tokens come from the cache). The teacher resampler follows by EMA; the parent's teacher encoder is carried
+through unchanged, so the stage-2 checkpoint holds everything a resampler-level cache needs.
 """
 
 from __future__ import annotations
@@ -14,18 +15,87 @@ from pathlib import Path
 from typing import Any
 
 import torch
-from torch import Tensor
+from torch import Tensor, nn
 
-from dawn_model.config import PipelineConfig
+from dawn_model.config import ModelConfig, PipelineConfig
+from dawn_model.dawn import DAWN
 from dawn_model.ema import ema_update
+from dawn_model.losses import reconstruction_loss
+from dawn_model.modules.action_head import ActionHead
+from dawn_model.modules.denoiser import PROPOSAL, ActionDenoiser
+from dawn_model.modules.resampler import ResamplerDecoder
 from dawn_model.train.latent_stage import LatentStageTask
 from dawn_model.train.lineage import freeze_all_but, prefixed, teacher_from
+from dawn_model.train.planning import PlanningTargets, denoise_step
+
+EXTRA_PREFIXES = ("decoder.", "aux_denoiser.", "aux_head.")
+
+
+class ResamplerObjective(nn.Module):
+    """The resampler R with its stage-2 decoder and auxiliary planner; forward returns the stage-2 losses."""
+
+    def __init__(self, model: DAWN, seed: int = 0) -> None:
+        super().__init__()
+        cfg = model.cfg
+        res, enc, den = cfg.resampler, cfg.encoder, cfg.denoiser
+        if model.resampler is None:
+            raise ValueError("the pipeline has no resampler to train ([model.resampler] enabled = false)")
+        self.model = model
+        torch.manual_seed(seed + 2)
+        self.decoder = ResamplerDecoder(res, enc.dim, enc.num_tokens)
+        self.aux_denoiser = self.aux_head = None
+        if res.aux_planner:  # reads the context z only, like the proposal of the main planner
+            self.aux_denoiser = ActionDenoiser(
+                den, cfg.trajectory.poses, res.latent_dim, res.num_latents, den.dim, 0, 0
+            )
+            self.aux_head = ActionHead(den.dim)
+
+    def stage_modules(self) -> dict[str, nn.Module]:
+        """The modules that exist only in this stage, by checkpoint prefix."""
+        out = {"decoder": self.decoder}
+        if self.aux_denoiser is not None:
+            out.update(aux_denoiser=self.aux_denoiser, aux_head=self.aux_head)
+        return out
+
+    def forward(
+        self,
+        dense: Tensor,
+        ego_status: Tensor | None = None,
+        command: Tensor | None = None,
+        trajectory: Tensor | None = None,
+        mask: Tensor | None = None,
+        generator: torch.Generator | None = None,
+    ) -> dict[str, Tensor]:
+        """dense (B, N, D_enc) encoder tokens; the auxiliary planner needs ego_status, command, trajectory."""
+        m, lcfg = self.model, self.model.cfg.loss
+        z = m.resampler.encode(dense)  # (B, Nz, D)
+        rec = reconstruction_loss(self.decoder(z), dense.detach(), lcfg.reconstruction_distance)
+        out = {"reconstruction": rec}
+        total = lcfg.reconstruction * rec
+        if self.aux_denoiser is not None and trajectory is not None:
+            if ego_status is None or command is None:
+                raise ValueError("the auxiliary planner needs ego_status and command")
+            c = m.conditioning(ego_status, command)
+            gt = PlanningTargets(m, trajectory, mask)
+            kv = self.aux_denoiser.project_memory(self.aux_denoiser.memory(c, context=z))
+            planner = (self.aux_denoiser, self.aux_head)
+            poses, logits = denoise_step(m, planner, c, kv, gt.x0, PROPOSAL, None, generator)
+            plan = gt.loss(poses, logits)
+            out["aux_planning"], out["aux_l2"] = plan["total"], plan["l2"]
+            total = total + lcfg.aux_planning * plan["total"]
+        out["total"] = total
+        return out
 
 
 class Stage2Task(LatentStageTask):
     stage = 2
     level = "encoder"
     arrays = ("dense",)
+    inherits = ("encoder",)
+
+    @staticmethod
+    def trains(cfg: ModelConfig) -> tuple[str, ...]:
+        return ("resampler", "conditioning") if cfg.resampler.aux_planner else ("resampler",)
 
     def __init__(
         self,
@@ -40,14 +110,15 @@ class Stage2Task(LatentStageTask):
         self.teacher = teacher_from(
             m.resampler, self.parent.teacher_part("resampler"), self.parent.path, "resampler"
         )
-        trained = [m.resampler]
+        self.objective = ResamplerObjective(m, pipeline.stage2.seed)
+        self.train_module = self.objective
         if pipeline.model.resampler.aux_planner:
-            trained += [m.aux_denoiser, m.aux_head, m.conditioning]
             self.fit_normalizer()
-        freeze_all_but(m, trained)
+        freeze_all_but(m, [getattr(m, n) for n in self.trains(pipeline.model)])
 
     def to(self, device: torch.device) -> None:
         super().to(device)
+        self.objective.to(device)
         self.teacher.to(device)
 
     def forward_inputs(
@@ -62,8 +133,17 @@ class Stage2Task(LatentStageTask):
         carried = {k: v for k, v in self.teacher_tensors.items() if not k.startswith("resampler.")}
         return {**carried, **prefixed("resampler", self.teacher)}
 
+    def extra_state(self) -> dict[str, Tensor]:
+        out: dict[str, Tensor] = {}
+        for name, module in self.objective.stage_modules().items():
+            out.update(prefixed(name, module))
+        return out
+
     def load_state(self, teacher: dict[str, Tensor], extra: dict[str, Tensor]) -> None:
         super().load_state(teacher, extra)
         own = {k[len("resampler.") :]: v for k, v in teacher.items() if k.startswith("resampler.")}
         if own:
             self.teacher.load_state_dict(own)
+        for name, module in self.objective.stage_modules().items():
+            p = name + "."
+            module.load_state_dict({k[len(p) :]: v for k, v in extra.items() if k.startswith(p)})
