@@ -24,12 +24,12 @@ import numpy as np
 import torch
 from torch.utils.data import DataLoader
 
-from dawn_data.cache_cli import build_cache
 from dawn_data.convert import ConvertOptions, convert
 from dawn_data.dataset import Dataset
 from dawn_data.synth import get_writer
 from dawn_data.windows import build_index
 from dawn_model.config import load_pipeline
+from dawn_model.train.cache_latents import build_cache
 from dawn_model.train.cli import run_stage
 from dawn_model.train.distributed import DistEnv, ShardedBatchSampler
 from dawn_model.train.logging import read_metrics

@@ -233,7 +233,7 @@ def preview(
 
 
 def _register_cache() -> None:
-    # The command module imports only typer; torch and dawn_model load inside the command.
+    # Provided by the model package (entry point); torch and the model load inside the command.
     from dawn_data.cache_cli import cache_latents
 
     app.command("cache-latents")(cache_latents)

@@ -1,4 +1,4 @@
-"""Latent cache (DESIGN.md section 6): encoder or resampler latents of every window, memory-mapped.
+"""Latent cache: encoder or resampler latents of every window, memory-mapped.
 
 Layout::
 
@@ -6,6 +6,8 @@ Layout::
                                       storage dtype, per-window array shapes, shard plan, completeness
     CACHE/index.parquet               window_id, log_id, anchor_frame, split -> (shard, row)
     CACHE/shards/shard-NNNNN.safetensors
+    CACHE/checkpoint/                 only for a cache made straight from pretrained V-JEPA 2 weights: the
+                                      stage-0 training checkpoint the latents were made with
 
 Levels: ``encoder`` stores ``dense`` (N, D), the student encoder's tokens of the window's context clip
 (stage 2); ``resampler`` stores ``z`` (Nz, D), the student latents of the context clip, and ``z_target``
@@ -299,7 +301,7 @@ def open_for_writing(
                 + _describe_mismatch(old, plan)
                 + "); choose a new --out or pass --overwrite",
             )
-    elif cache.exists() and any(p.name != "shards" for p in cache.iterdir()):
+    elif cache.exists() and any(p.name not in ("shards", "checkpoint") for p in cache.iterdir()):
         raise DawnDataError(cache, "exists and is not a latent cache; choose a new --out")
     (cache / "shards").mkdir(parents=True, exist_ok=True)
     if rank == 0:

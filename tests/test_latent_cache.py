@@ -7,6 +7,7 @@ import copy
 import json
 import subprocess
 import sys
+from pathlib import Path
 
 import numpy as np
 import polars as pl
@@ -168,11 +169,45 @@ def test_a_cache_of_other_inputs_is_refused(tmp_path):
 
 
 def test_dawn_data_cache_modules_do_not_import_torch():
-    code = "import sys, dawn_data.latent_cache, dawn_data.cache_cli; print('torch' in sys.modules)"
+    code = (
+        "import sys, dawn_data.latent_cache, dawn_data.cache_cli, dawn_data.cli; "
+        "print('torch' in sys.modules, 'dawn_model.dawn' in sys.modules)"
+    )
     out = subprocess.run(
         [sys.executable, "-c", code], cwd=ROOT, env=subprocess_env(), capture_output=True, text=True
     )
-    assert out.stdout.strip() == "False", out.stderr
+    assert out.stdout.strip() == "False False", out.stderr
+
+
+def test_dawn_data_imports_nothing_from_dawn_model():
+    """The dependency runs one way: no module of dawn_data imports or names the model package; the
+    cache-latents command reaches dawn-data through the dawn_data.commands entry point."""
+    import ast
+
+    offenders = []
+    for path in sorted((ROOT / "dawn_data").rglob("*.py")):
+        text = path.read_text(encoding="utf-8")
+        for node in ast.walk(ast.parse(text)):
+            names = []
+            if isinstance(node, ast.Import):
+                names = [a.name for a in node.names]
+            elif isinstance(node, ast.ImportFrom):
+                names = [node.module or ""]
+            offenders += [f"{path.name}: import {n}" for n in names if n.split(".")[0] == "dawn_model"]
+        if "dawn_model" in text:
+            offenders.append(f"{path.name}: names dawn_model")
+    assert offenders == []
+    from dawn_data.cache_cli import cache_latents
+
+    assert cache_latents.__module__ == "dawn_model.train.cache_latents"  # provided by the entry point
+    proc = subprocess.run(
+        [str(Path(sys.executable).parent / "dawn-data"), "cache-latents", "--help"],
+        cwd=ROOT,
+        env=subprocess_env(),
+        capture_output=True,
+        text=True,
+    )
+    assert proc.returncode == 0 and "--init-encoder" in proc.stdout and "--level" in proc.stdout
 
 
 # real latents ------------------------------------------------------------------------------------------
@@ -281,7 +316,7 @@ def test_cache_command_refuses_foreign_folder_with_one_line(
         [
             sys.executable,
             "-m",
-            "dawn_data.cache_cli",
+            "dawn_model.train.cache_latents",
             str(synth_dataset),
             "--checkpoint",
             str(stage1_run),
@@ -314,7 +349,7 @@ def test_torchrun_cache_equals_single_process_cache(tmp_path, synth_dataset, sta
             "--nproc_per_node",
             "2",
             "-m",
-            "dawn_data.cache_cli",
+            "dawn_model.train.cache_latents",
             str(synth_dataset),
             "--checkpoint",
             str(stage1_run),

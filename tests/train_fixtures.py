@@ -130,7 +130,7 @@ def stage1_run(tmp_path_factory, synth_dataset) -> Path:
 
 @shared
 def encoder_cache(tmp_path_factory, synth_dataset, stage1_run) -> Path:
-    from dawn_data.cache_cli import build_cache
+    from dawn_model.train.cache_latents import build_cache
 
     out = tmp_path_factory.mktemp("caches") / "encoder"
     build_cache(synth_dataset, stage1_run, "encoder", out, dtype="fp32", shard_size=24, progress=False)
@@ -144,7 +144,7 @@ def stage2_run(tmp_path_factory, encoder_cache) -> Path:
 
 @shared
 def resampler_cache(tmp_path_factory, synth_dataset, stage2_run) -> Path:
-    from dawn_data.cache_cli import build_cache
+    from dawn_model.train.cache_latents import build_cache
 
     out = tmp_path_factory.mktemp("caches") / "resampler"
     build_cache(synth_dataset, stage2_run, "resampler", out, dtype="bf16", shard_size=24, progress=False)

@@ -1,13 +1,21 @@
-"""`dawn-data cache-latents`: encode every window of a dataset once and store the latents (DESIGN.md 6).
+"""`dawn-data cache-latents`: encode every window of a dataset once and store the latents.
 
-Registered by the command line as ``app.command("cache-latents")(cache_latents)``; it also runs on its
-own (``python -m dawn_data.cache_cli``), which is how ``torchrun`` starts it on several processes: each
-rank writes the shards ``rank, rank + world, ...``, and rank 0 writes the index once all are there. The
-model code (and torch) is imported inside the command only.
+The command belongs to the model package and plugs into the ``dawn-data`` command line through the
+``dawn_data.commands`` entry point (``dawn_data`` itself never imports the model). It also runs on its own
+(``python -m dawn_model.train.cache_latents``), which is how ``torchrun`` starts it on several processes:
+each rank writes the shards ``rank, rank + world, ...``, and rank 0 writes the index once all are there.
+This module imports only typer at load time, so registering the command costs ``dawn-data`` nothing;
+torch and the model load inside the command.
+
+Latents come from a training checkpoint (``--checkpoint``), or, for the encoder level when stage 1 is
+skipped, straight from pretrained V-JEPA 2 weights (``--init-encoder`` with ``--pipeline``): the cache then
+holds, under ``CACHE/checkpoint``, the stage-0 checkpoint it was made with (the pipeline's model with the
+pretrained encoder and EMA teacher), which stage 2 starts from.
 """
 
 from __future__ import annotations
 
+import json
 import sys
 from pathlib import Path
 from typing import Optional
@@ -19,7 +27,18 @@ from dawn_data.errors import DawnDataError
 
 def cache_latents(
     dataset: Path = typer.Argument(..., help="Unified dataset folder (with its window index)."),
-    checkpoint: Path = typer.Option(..., "--checkpoint", help="Training checkpoint or run folder."),
+    checkpoint: Optional[Path] = typer.Option(
+        None, "--checkpoint", help="Training checkpoint or run folder to encode with."
+    ),
+    init_encoder: Optional[str] = typer.Option(
+        None,
+        "--init-encoder",
+        help="Instead of --checkpoint (encoder level, stage 1 skipped): V-JEPA 2 weights, a Hugging Face "
+        "VJEPA2Model folder, an official .pt or a Hub id; needs --pipeline.",
+    ),
+    pipeline: Optional[Path] = typer.Option(
+        None, "--pipeline", help="Pipeline TOML of the model, with --init-encoder."
+    ),
     level: str = typer.Option(
         ..., "--level", help="encoder (dense tokens, stage 2) or resampler (z, z_target)."
     ),
@@ -45,6 +64,8 @@ def cache_latents(
             checkpoint,
             level,
             out,
+            init_encoder=init_encoder,
+            pipeline=pipeline,
             dtype=dtype,
             batch_size=batch_size,
             shard_size=shard_size,
@@ -62,9 +83,11 @@ def cache_latents(
 
 def build_cache(
     dataset: str | Path,
-    checkpoint: str | Path,
+    checkpoint: str | Path | None,
     level: str,
     out: str | Path,
+    init_encoder: str | Path | None = None,
+    pipeline: str | Path | None = None,
     dtype: str = "bf16",
     batch_size: int = 16,
     shard_size: int | None = None,
@@ -96,6 +119,14 @@ def build_cache(
         raise DawnDataError(None, f"--dtype must be one of {', '.join(DTYPES)}, got {dtype!r}")
     if precision not in ("bf16", "fp32"):
         raise DawnDataError(None, f"--precision must be bf16 or fp32, got {precision!r}")
+    if (checkpoint is None) == (init_encoder is None):
+        raise DawnDataError(None, "pass --checkpoint (a training run) or --init-encoder (V-JEPA 2 weights)")
+    if init_encoder is not None and (level != "encoder" or pipeline is None):
+        raise DawnDataError(
+            init_encoder,
+            "--init-encoder makes encoder-level caches (resampler latents need a trained stage-2 "
+            "checkpoint) and needs --pipeline for the model configuration",
+        )
 
     # torch and the model only from here on
     from dawn_model.config import to_dict
@@ -108,6 +139,8 @@ def build_cache(
     ds = Dataset(dataset)
     env = init_distributed(device)
     try:
+        if init_encoder is not None:
+            checkpoint = _pretrained_parent(pipeline, init_encoder, out, env, overwrite)
         models = load_latent_models(checkpoint, level, env.device, precision)
         history, future = models.cfg.encoder.frames, models.cfg.predictor.target_frames
         windows, used_stride = find_windows(ds, history, future, stride)
@@ -167,6 +200,45 @@ def build_cache(
         )
     finally:
         shutdown(env)
+
+
+def _pretrained_parent(pipeline: str | Path, source: str | Path, out: Path, env, overwrite: bool) -> Path:
+    """The stage-0 checkpoint of a cache made from pretrained weights, at ``out/checkpoint``.
+
+    Rank 0 writes it beside the cache first and moves it in only if the folder is free or holds a cache of
+    the same weights, so that a cache of other inputs is refused without being touched."""
+    import shutil
+
+    from dawn_model.config import load_pipeline
+    from dawn_model.train import checkpoint as ckpt
+    from dawn_model.train.distributed import barrier
+    from dawn_model.train.pretrained import pretrained_checkpoint
+
+    final = out / "checkpoint"
+    if env.is_main:
+        tmp = out.with_name(f".{out.name}.checkpoint.tmp")
+        shutil.rmtree(tmp, ignore_errors=True)
+        pretrained_checkpoint(load_pipeline(pipeline), source, tmp)
+        sha = ckpt.checkpoint_sha256(tmp)
+        if (out / "manifest.json").exists():
+            old = json.loads((out / "manifest.json").read_text(encoding="utf-8")).get("checkpoint", {})
+            if old.get("sha256") != sha and not overwrite:
+                shutil.rmtree(tmp)
+                was = str(old.get("sha256"))[:12]
+                raise DawnDataError(
+                    out,
+                    f"holds a latent cache of different inputs (checkpoint sha256 {was} vs {sha[:12]}); "
+                    "choose a new --out or pass --overwrite",
+                )
+        elif out.exists() and any(out.iterdir()):
+            shutil.rmtree(tmp)
+            raise DawnDataError(out, "exists and is not a latent cache; choose a new --out")
+        out.mkdir(parents=True, exist_ok=True)
+        if final.exists():
+            shutil.rmtree(final)
+        tmp.replace(final)
+    barrier(env)
+    return final
 
 
 if __name__ == "__main__":
