@@ -4,7 +4,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: demo test lint install clean
+.PHONY: demo ablate test lint install clean
 
 $(STAMP): pyproject.toml constraints.txt
 	$(PYTHON) -m venv $(VENV)
@@ -23,6 +23,10 @@ lint: $(STAMP)
 
 demo: $(STAMP)
 	PATH="$(abspath $(BIN)):$$PATH" bash scripts/demo.sh
+
+# the seed's ablation tables, one trained model per row, from the demo's stage 1-3 checkpoints
+ablate: $(STAMP)
+	PATH="$(abspath $(BIN)):$$PATH" bash scripts/ablate.sh
 
 clean:
 	rm -rf $(VENV) demo_out

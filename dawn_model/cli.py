@@ -83,10 +83,11 @@ def bench(
     typer.echo(format_table(rows, machine_info(dev), header))
 
 
+# inference-time switches of `eval --ablate`: the same definitions as the trained coupling rows
+# (dawn_model.ablate), applied to a model trained with both directions on
 ABLATIONS = {
     "world-to-action": {"world_to_action": False},
     "action-to-world": {"action_to_world": False},
-    "interaction": {"world_to_action": False, "action_to_world": False},
 }
 
 
@@ -144,7 +145,10 @@ def eval_command(
     ),
     rollout: Optional[float] = typer.Option(None, "--rollout", min=0.0, help="World rollout T_w in seconds."),
     ablate: Optional[str] = typer.Option(
-        None, "--ablate", help="Switch off world-to-action, action-to-world, or both (interaction)."
+        None,
+        "--ablate",
+        help="Inference-time switch: world-to-action (refinement reads the context z) or action-to-world "
+        "(the rollout ignores the action). Trained ablations: `dawn-model ablate --train`.",
     ),
     out: Optional[Path] = typer.Option(
         None, "--out", help="Report path without suffix (default: next to the run)."
@@ -201,73 +205,140 @@ def eval_command(
     typer.echo(f"wrote {json_path} and {md_path}", err=True)
 
 
+def _float_list(text: str, what: str) -> list[float]:
+    try:
+        return [float(x) for x in text.split(",") if x.strip()]
+    except ValueError:
+        raise typer.BadParameter(f"{what} takes a comma-separated list of numbers, got {text!r}") from None
+
+
 @app.command()
 @bad_input_exits_1
 def ablate(
-    checkpoint: Path = typer.Option(..., "--checkpoint", help="Stage-4 run folder or checkpoint."),
     data: Path = typer.Option(..., "--data", help="Unified dataset with its window index."),
+    train: bool = typer.Option(
+        False,
+        "--train",
+        help="The seed's ablation tables, one model trained per row (needs --pipeline). Without it: "
+        "inference-time switches of the --checkpoint model.",
+    ),
+    pipeline: Optional[Path] = typer.Option(
+        None, "--pipeline", help="With --train: the DAWN pipeline the variants are cut from."
+    ),
+    checkpoint: Optional[Path] = typer.Option(
+        None, "--checkpoint", help="Without --train: the stage-4 run whose switches are scored."
+    ),
+    out: Optional[Path] = typer.Option(
+        None, "--out", help="Folder for ablation.json/.md and the rounds plot (with --train: and the runs)."
+    ),
+    shared: Optional[Path] = typer.Option(
+        None,
+        "--shared",
+        help="With --train: folder with runs/stage1..3 and cache/encoder, cache/resampler (the layout of "
+        "`make demo`'s output) to reuse; whatever is missing is trained there. Default: OUT/shared.",
+    ),
+    epochs: Optional[int] = typer.Option(
+        None,
+        "--epochs",
+        min=1,
+        help="With --train: stage-4 epochs of every variant (default: the pipeline's).",
+    ),
+    tables: str = typer.Option(
+        "components,rounds,rollout,coupling,tokens",
+        "--tables",
+        help="With --train: which tables (comma-separated); rows they share are trained once.",
+    ),
+    rounds: str = typer.Option("1,2,3,4,5,6", "--rounds", help="With --train: rows of the rounds table."),
+    horizons: str = typer.Option("0,1,2,3,4", "--horizons", help="Rollout horizons T_w in seconds."),
+    tokens: str = typer.Option("16,64", "--tokens", help="With --train: rows of the resampler tokens table."),
     protocol: str = typer.Option(
         "navsim", "--protocol", help="navsim (PDMS tables, as the seed) or nuscenes."
     ),
-    out: Optional[Path] = typer.Option(
-        None, "--out", help="Folder for ablation.json/.md and the rounds plot."
-    ),
-    checkpoint_64: Optional[Path] = typer.Option(
-        None, "--checkpoint-64", help="A second model trained with 64 resampler tokens (tokens table)."
-    ),
     split: str = typer.Option("val,test", "--split", help="Held-out splits (comma-separated)."),
     limit: Optional[int] = typer.Option(
-        None, "--limit", min=1, help="Use an even subset of this many windows."
+        None, "--limit", min=1, help="Score an even subset of this many windows."
     ),
-    max_rounds: int = typer.Option(6, "--max-rounds", min=0, help="Rounds table from K = 0 to this."),
+    max_rounds: int = typer.Option(
+        6, "--max-rounds", min=0, help="Without --train: rounds switched from K = 0 to this."
+    ),
     device: Optional[str] = typer.Option(None, "--device", help="cpu or cuda (default: GPU if any)."),
     seed: int = typer.Option(0, "--seed", help="Seed of the diffusion noise."),
 ) -> None:
-    """The seed's ablation tables: rounds, rollout horizon, coupling directions, resampler tokens."""
+    """The seed's ablation tables (components, rounds, rollout horizon with and without interaction,
+    coupling directions, resampler tokens), each row a model trained for it (--train); or inference-time
+    switches of one trained model, labelled as such."""
     import json
+
+    if protocol not in ("nuscenes", "navsim"):
+        raise typer.BadParameter("--protocol must be nuscenes or navsim")
+    if train:
+        from dawn_model.config import load_pipeline
+        from dawn_model.train.ablation import TrainedAblation
+
+        if pipeline is None or checkpoint is not None:
+            raise typer.BadParameter("--train takes --pipeline (and no --checkpoint)")
+        if out is None:
+            raise typer.BadParameter("--train needs --out, the folder its runs go to")
+        runner = TrainedAblation(
+            load_pipeline(pipeline),
+            data,
+            out,
+            shared=shared,
+            epochs=epochs,
+            tables=[t.strip() for t in tables.split(",") if t.strip()],
+            rounds=[int(r) for r in _float_list(rounds, "--rounds")],
+            horizons=_float_list(horizons, "--horizons"),
+            tokens=[int(t) for t in _float_list(tokens, "--tokens")],
+            protocol=protocol,
+            splits=_splits(split),
+            limit=limit,
+            seed=seed,
+            device=device,
+        )
+        runner.run()
+        typer.echo((out / "ablation.md").read_text(encoding="utf-8"))
+        typer.echo(f"wrote {out}/ablation.md, ablation.json and rounds.png", err=True)
+        return
 
     from tqdm import tqdm
 
     from dawn_data.dataset import Dataset
-    from dawn_model.ablate import headline, markdown_tables, run_ablations
+    from dawn_model.ablate import headline, markdown_switches, run_switches
     from dawn_model.evaluate import eval_windows, load_dawn
     from dawn_model.visualize import plot_metric_vs_rounds
 
-    if protocol not in ("nuscenes", "navsim"):
-        raise typer.BadParameter("--protocol must be nuscenes or navsim")
-    dev = _device(device)
-    model, ckpt_path = load_dawn(checkpoint, dev)
-    model_64 = load_dawn(checkpoint_64, dev)[0] if checkpoint_64 else None
+    if checkpoint is None or pipeline is not None or shared is not None or epochs is not None:
+        raise typer.BadParameter(
+            "without --train, pass --checkpoint (and none of --pipeline/--shared/--epochs)"
+        )
+    model, ckpt_path = load_dawn(checkpoint, _device(device))
     windows = eval_windows(Dataset(data), model, _splits(split), limit=limit, with_train=False)
-    bar = tqdm(desc="ablate", total=max_rounds + 1 + 5 + 2, unit="setting")
+    hs = _float_list(horizons, "--horizons")
+    bar = tqdm(desc="ablate (switches)", total=max_rounds + 1 + len(hs) + 1, unit="setting")
 
     def progress(label: str) -> None:
         bar.set_postfix_str(label)
         bar.update(1)
 
-    tables = run_ablations(
-        model,
-        windows,
-        protocol,
-        rounds=range(0, max_rounds + 1),
-        model_64=model_64,
-        seed=seed,
-        progress=progress,
+    result = run_switches(
+        model, windows, protocol, rounds=range(0, max_rounds + 1), horizons=hs, seed=seed, progress=progress
     )
     bar.close()
     out = out or ckpt_path.parent / f"ablation-{protocol}"
     out.mkdir(parents=True, exist_ok=True)
-    text = f"# DAWN ablations ({protocol}, {len(windows)} windows)\n\n" + markdown_tables(
-        tables, protocol, model.cfg.trajectory.poses * model.cfg.trajectory.dt
+    text = f"# DAWN inference-time switches ({protocol}, {len(windows)} windows)\n\n" + markdown_switches(
+        result, protocol, model.cfg.interaction.train_rounds
     )
     tmp = out / ".ablation.md.tmp"
     tmp.write_text(text, encoding="utf-8")
     tmp.replace(out / "ablation.md")
     tmp = out / ".ablation.json.tmp"
-    tmp.write_text(json.dumps(tables, indent=2) + "\n", encoding="utf-8")
+    tmp.write_text(
+        json.dumps({"kind": "inference-time switches", **result}, indent=2) + "\n", encoding="utf-8"
+    )
     tmp.replace(out / "ablation.json")
     plot_metric_vs_rounds(
-        tables["rounds"], headline(protocol), out / "rounds.png", f"{headline(protocol)} vs rounds"
+        result["rounds"], headline(protocol), out / "rounds.png", f"{headline(protocol)} vs rounds (switched)"
     )
     typer.echo(text)
     typer.echo(f"wrote {out}/ablation.md, ablation.json and rounds.png", err=True)

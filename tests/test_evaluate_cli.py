@@ -18,11 +18,11 @@ runner = CliRunner()
 @pytest.fixture(scope="module")
 def trained(tmp_path_factory) -> tuple[Path, Path]:
     """(dataset, stage-4 run) of the tiny model with 8 poses and 12 future frames, a few steps per stage."""
-    from dawn_data.cache_cli import build_cache
     from dawn_data.convert import ConvertOptions, convert
     from dawn_data.dataset import Dataset
     from dawn_data.synth import get_writer
     from dawn_data.windows import build_index
+    from dawn_model.train.cache_latents import build_cache
     from dawn_model.train.cli import run_stage
 
     root = tmp_path_factory.mktemp("evaluate")
@@ -119,20 +119,26 @@ def test_eval_switches_change_the_plans(trained, tmp_path):
     assert outs["w2a"][prop]["uniad/L2@3s"] == pytest.approx(outs["full"][prop]["uniad/L2@3s"])
 
 
-def test_ablate_writes_the_seed_tables(trained, tmp_path):
+def test_ablate_without_training_scores_labelled_inference_time_switches(trained, tmp_path):
     data, run = trained
     text = invoke(
         "ablate", "--checkpoint", run, "--data", data, "--out", tmp_path, "--max-rounds", 2, "--split", "val"
     )
     tables = json.loads((tmp_path / "ablation.json").read_text())
+    assert tables["kind"] == "inference-time switches"
     assert list(tables["rounds"]) == ["0", "1", "2"]
     assert list(tables["rollout"]) == ["0s", "1s", "2s"]  # the tiny model's horizon is 2 s
     assert set(tables["coupling"]) == {"DAWN", "w/o World -> Action", "w/o Action -> World"}
     for row in tables["rounds"].values():
         assert 0 <= row["PDMS"] <= 100 and row["Lat. (ms)"] > 0
+    # T_w = 0 is the proposal only, as K = 0 is
+    assert tables["rollout"]["0s"]["PDMS"] == tables["rounds"]["0"]["PDMS"]
+    assert "Inference-time switches of one model trained with everything on" in text
     assert "| # Rounds | NC | DAC | EP | C | TTC | PDMS | Lat. (ms) |" in text
-    assert "| T_w | H_a | PDMS | w/o Int. | Lat. (ms) |" in text
+    assert "w/o Int." not in text  # needs a model trained without interaction: ablate --train
     assert (tmp_path / "rounds.png").stat().st_size > 5000
+    result = runner.invoke(app, ["ablate", "--data", str(data), "--out", str(tmp_path)])
+    assert result.exit_code == 2 and "--checkpoint" in result.output
 
 
 def test_visualize_and_plan(trained, tmp_path):

@@ -1,0 +1,310 @@
+"""Trained ablations (``dawn-model ablate --train``): one stage-4 model per row of the seed's tables.
+
+Shared inputs, each trained or built once and reused by every variant (and by a later run):
+
+    SHARED/runs/stage1   SHARED/cache/encoder      stage 1 and its encoder-level cache
+    SHARED/runs/stage2   SHARED/cache/resampler    stage 2 and its resampler-level cache
+    SHARED/runs/stage3                             stage 3 (the world predictor)
+    SHARED/runs/stage2-N SHARED/cache/resampler-N  stage 2 with N resampler latents (the tokens table)
+
+``SHARED`` is the demo's output folder after ``make demo`` (the same layout), or ``OUT/shared``. Then every
+variant (``dawn_model.ablate``) trains its own stage 4 into ``OUT/variants/KEY`` from the shared checkpoint
+its definition names, with the pipeline's stage-4 schedule (``epochs`` overrides its length, the same for
+every variant), and is scored on the same held-out windows with the same solver noise
+(``OUT/scores/KEY.json``). Everything is resumable: a finished run or score is kept, an interrupted one
+continues. The tables, the controls (constant velocity, ego-status MLP on the same windows) and each
+variant's training and scoring time go to ``OUT/ablation.md`` and ``OUT/ablation.json``.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import sys
+import time
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+from dawn_data.dataset import Dataset
+from dawn_model.ablate import (
+    DEFINITIONS,
+    TABLES,
+    Variant,
+    fill,
+    headline,
+    markdown_trained,
+    trained_tables,
+    unique_variants,
+)
+from dawn_model.config import PipelineConfig, to_dict
+from dawn_model.train import checkpoint as ckpt
+
+
+def _log(message: str) -> None:
+    print(message, file=sys.stderr, flush=True)
+
+
+def _write_json(path: Path, doc: Any) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.tmp")
+    tmp.write_text(json.dumps(doc, indent=1, sort_keys=True) + "\n", encoding="utf-8")
+    tmp.replace(path)
+
+
+def _read_json(path: Path) -> dict | None:
+    try:
+        return json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, json.JSONDecodeError):
+        return None
+
+
+class TrainedAblation:
+    def __init__(
+        self,
+        pipeline: PipelineConfig,
+        data: str | Path,
+        out: str | Path,
+        shared: str | Path | None = None,
+        epochs: int | None = None,
+        tables: Sequence[str] = TABLES,
+        rounds: Sequence[int] = range(1, 7),
+        horizons: Sequence[float] = (0, 1, 2, 3, 4),
+        tokens: Sequence[int] = (16, 64),
+        protocol: str = "navsim",
+        splits: Sequence[str] = ("val", "test"),
+        limit: int | None = None,
+        seed: int = 0,
+        device: str | None = None,
+    ) -> None:
+        self.base, self.data, self.out = pipeline, Path(data), Path(out)
+        self.shared = Path(shared) if shared is not None else self.out / "shared"
+        self.epochs, self.protocol, self.splits = epochs, protocol, list(splits)
+        self.limit, self.seed, self.device = limit, seed, device
+        self.tables = trained_tables(pipeline.model, tables, rounds, horizons, tokens)
+        self.variants = unique_variants(self.tables)
+        self.timing: dict[str, dict[str, float]] = {}
+        self._ready: dict[str, Path] = {}
+
+    # shared stages --------------------------------------------------------------------------------------
+    def run_dir(self, name: str) -> Path:
+        return self.shared / "runs" / name
+
+    def cache_dir(self, name: str) -> Path:
+        return self.shared / "cache" / name
+
+    def _train(self, stage: int, pipeline: PipelineConfig | Path, out: Path, **kwargs: Any) -> float:
+        from dawn_model.train.cli import run_stage
+
+        done = (out / "final" / ckpt.STATE_FILE).exists()
+        start = time.perf_counter()
+        run_stage(stage, pipeline, out=out, resume=True, workers=0, device=self.device, **kwargs)
+        return 0.0 if done else time.perf_counter() - start
+
+    def _cache(self, checkpoint: Path, level: str, out: Path) -> float:
+        from dawn_model.train.cache_latents import build_cache
+
+        done = (out / "manifest.json").exists() and (_read_json(out / "manifest.json") or {}).get("complete")
+        start = time.perf_counter()
+        build_cache(
+            self.data,
+            checkpoint,
+            level,
+            out,
+            dtype="fp32",
+            device=self.device,
+            precision=self.base.stage1.precision,
+            progress=True,
+        )
+        return 0.0 if done else time.perf_counter() - start
+
+    def _tokens_pipeline(self, tokens: int) -> PipelineConfig:
+        from dawn_model.config import pipeline_from_dict
+
+        raw = to_dict(self.base)
+        raw["model"]["resampler"]["num_latents"] = tokens
+        raw["model"]["interaction"].update(rounds=0, train_rounds=0)  # the tokens rows are proposal-only
+        raw["name"] = f"{self.base.name}-{tokens}tok"
+        return pipeline_from_dict(raw)
+
+    def ensure(self, name: str) -> Path:
+        """A shared run or cache by its name in ``Variant.parent`` / ``Variant.cache``, made if missing."""
+        if name not in self._ready:
+            self._ready[name] = self._make(name)
+        return self._ready[name]
+
+    def _make(self, name: str) -> Path:
+        t = self.timing.setdefault("shared", {})
+        if name == "stage1":
+            t[name] = self._train(1, self.base, self.run_dir(name), data=self.data)
+            return self.run_dir(name)
+        if name == "encoder":
+            t[name] = self._cache(self.ensure("stage1"), "encoder", self.cache_dir(name))
+            return self.cache_dir(name)
+        if name == "stage2":
+            t[name] = self._train(2, self.base, self.run_dir(name), cache=self.ensure("encoder"))
+            return self.run_dir(name)
+        if name == "resampler":
+            t[name] = self._cache(self.ensure("stage2"), "resampler", self.cache_dir(name))
+            return self.cache_dir(name)
+        if name == "stage3":
+            t[name] = self._train(3, self.base, self.run_dir(name), cache=self.ensure("resampler"))
+            return self.run_dir(name)
+        if name.startswith("stage2-"):
+            tokens = int(name.split("-")[1])
+            pipeline = self._tokens_pipeline(tokens)
+            t[name] = self._train(2, pipeline, self.run_dir(name), cache=self.ensure("encoder"))
+            return self.run_dir(name)
+        if name.startswith("resampler-"):
+            tokens = name.split("-")[1]
+            t[name] = self._cache(self.ensure(f"stage2-{tokens}"), "resampler", self.cache_dir(name))
+            return self.cache_dir(name)
+        raise ValueError(f"unknown shared input {name!r}")
+
+    # variants -------------------------------------------------------------------------------------------
+    def variant_dir(self, v: Variant) -> Path:
+        return self.out / "variants" / v.key
+
+    def train_variant(self, v: Variant) -> Path:
+        parent, cache = self.ensure(v.parent), self.ensure(v.cache)
+        out = self.variant_dir(v)
+        seconds = self._train(4, v.pipeline(self.base, self.epochs), out, cache=cache, init=parent)
+        record = _read_json(out / "ablation-time.json") or {}
+        if seconds:
+            record["train_s"] = record.get("train_s", 0.0) + seconds
+            _write_json(out / "ablation-time.json", record)
+        return out
+
+    # scoring --------------------------------------------------------------------------------------------
+    def _windows(self, model):
+        from dawn_model.evaluate import eval_windows
+
+        if not hasattr(self, "_eval"):
+            self._eval = eval_windows(Dataset(self.data), model, self.splits, self.limit, with_train=False)
+            ids = "\n".join(self._eval.windows["window_id"].to_list())
+            self._eval_id = hashlib.sha256(ids.encode()).hexdigest()
+        return self._eval
+
+    def score_variant(self, v: Variant) -> dict[str, float]:
+        from dawn_model.ablate import Ablation
+        from dawn_model.evaluate import load_dawn
+        from dawn_model.train.loop import seed_everything
+
+        run = self.variant_dir(v)
+        sha = ckpt.checkpoint_sha256(ckpt.resolve_checkpoint(run))
+        path = self.out / "scores" / f"{v.key}.json"
+        model, _ = load_dawn(run, self._torch_device())
+        windows = self._windows(model)
+        old = _read_json(path)
+        key = {
+            "checkpoint_sha256": sha,
+            "windows": self._eval_id,
+            "seed": self.seed,
+            "protocol": self.protocol,
+        }
+        if old is not None and all(old.get(k) == val for k, val in key.items()):
+            return old["row"]
+        start = time.perf_counter()
+        seed_everything(self.seed)
+        row = Ablation(model, windows, self.protocol, self.seed).run()
+        _write_json(path, {**key, "row": row, "eval_s": time.perf_counter() - start})
+        return row
+
+    def controls(self) -> dict[str, dict[str, float]]:
+        from dawn_model.evaluate import baselines, eval_windows, load_dawn, score
+
+        path = self.out / "scores" / "controls.json"
+        old = _read_json(path)
+        if old is not None and old.get("windows") == self._eval_id and old.get("seed") == self.seed:
+            return old["rows"]
+        first = next(iter(self.variants.values()))
+        model, _ = load_dawn(self.variant_dir(first), self._torch_device())
+        data = eval_windows(Dataset(self.data), model, self.splits, self.limit, with_train=True)
+        rows = score(self.protocol, baselines(data, self.protocol, seed=self.seed), data.scenes)
+        _write_json(path, {"windows": self._eval_id, "seed": self.seed, "rows": rows})
+        return rows
+
+    def _torch_device(self):
+        import torch
+
+        return torch.device(self.device or ("cuda" if torch.cuda.is_available() else "cpu"))
+
+    # all ------------------------------------------------------------------------------------------------
+    def run(self) -> dict[str, Any]:
+        start = time.perf_counter()
+        n = len(self.variants)
+        for i, v in enumerate(self.variants.values(), 1):
+            _log(f"==> ablation variant {i}/{n}: {v.key} ({v.description})")
+            self.train_variant(v)
+        scores = {}
+        for i, v in enumerate(self.variants.values(), 1):
+            _log(f"==> scoring variant {i}/{n}: {v.key}")
+            scores[v.key] = self.score_variant(v)
+        controls = self.controls()
+        tables = fill(self.tables, scores, self.protocol)
+        doc = {
+            "protocol": self.protocol,
+            "windows": len(self._eval),
+            "stage4_epochs": self.epochs or self.base.stage4.epochs,
+            "tables": tables,
+            "controls": controls,
+            "variants": {k: self._variant_record(v) for k, v in self.variants.items()},
+            "rows": {t: {label: v.key for label, v in rows.items()} for t, rows in self.tables.items()},
+            "shared_s": self.timing.get("shared", {}),
+            "this_run_s": time.perf_counter() - start,
+        }
+        self.write(doc)
+        return doc
+
+    def _variant_record(self, v: Variant) -> dict[str, Any]:
+        run = self.variant_dir(v)
+        info = _read_json(run / "run.json") or {}
+        score = _read_json(self.out / "scores" / f"{v.key}.json") or {}
+        return {
+            "description": v.description,
+            "overrides": v.overrides,
+            "parent": v.parent,
+            "cache": v.cache,
+            "steps": info.get("total_steps"),
+            "train_s": (_read_json(run / "ablation-time.json") or {}).get("train_s"),
+            "eval_s": score.get("eval_s"),
+        }
+
+    def write(self, doc: dict[str, Any]) -> None:
+        from dawn_model.visualize import plot_metric_vs_rounds
+
+        cfg = self.base.model
+        horizon_a = cfg.trajectory.poses * cfg.trajectory.dt
+        head = headline(self.protocol)
+        lines = [
+            f"# DAWN trained ablations ({self.protocol}, {doc['windows']} held-out windows, "
+            f"{doc['stage4_epochs']} stage-4 epochs per variant)\n",
+            "Every row is a model trained for it (stage 4 from the shared stage 1-3 checkpoints, same data, "
+            "schedule and seed), scored on the same windows with the same solver noise. "
+            f"Latency: median ms to plan one window from its clip, batch 1. Definitions: {_definitions()}\n",
+            markdown_trained(doc["tables"], self.protocol, horizon_a, doc["controls"]),
+            "### Variants\n",
+            "| variant | definition | stage-4 steps | train s | score s |",
+            "|---|---|---:|---:|---:|",
+        ]
+        for key, rec in doc["variants"].items():
+            cells = [rec["steps"], rec["train_s"], rec["eval_s"]]
+            shown = ["-" if c is None else (f"{c:.0f}" if isinstance(c, float) else str(c)) for c in cells]
+            lines.append(f"| {key} | {rec['description']} | " + " | ".join(shown) + " |")
+        shared = ", ".join(f"{k} {v:.0f} s" for k, v in doc["shared_s"].items() if v) or "all reused"
+        minutes = doc["this_run_s"] / 60
+        lines.append(f"\nShared stages and caches made in this run: {shared}. This run: {minutes:.1f} min.\n")
+        self.out.mkdir(parents=True, exist_ok=True)
+        text = "\n".join(lines)
+        tmp = self.out / ".ablation.md.tmp"
+        tmp.write_text(text, encoding="utf-8")
+        tmp.replace(self.out / "ablation.md")
+        _write_json(self.out / "ablation.json", doc)
+        if len(doc["tables"].get("rounds", {})) > 1:
+            plot_metric_vs_rounds(
+                doc["tables"]["rounds"], head, self.out / "rounds.png", f"{head} vs rounds (each trained)"
+            )
+
+
+def _definitions() -> str:
+    return "; ".join(f"{name}: {text}" for name, text in DEFINITIONS.items()) + "."
