@@ -2,12 +2,13 @@
 
 from __future__ import annotations
 
+import re
 from pathlib import Path
 
 import pytest
 
 from dawn_data.errors import DawnDataError
-from dawn_model.config import load_pipeline, model_from_dict, to_dict
+from dawn_model.config import load_pipeline, model_from_dict, pipeline_from_dict, to_dict
 
 ROOT = Path(__file__).resolve().parents[1]
 PIPELINES = ROOT / "pipelines"
@@ -113,6 +114,14 @@ def test_unknown_section_is_named(tmp_path: Path) -> None:
         ("[model.diffusion]\ntruncation = 0.002\n", "exceeds the 2 timesteps in use"),
         ("[model.conditioning]\nhistory_poses = 4\n", "history_poses = 4 must be below the 4 context frames"),
         ("[model.conditioning]\nhistory_scale = [1.0, 0.0, 1.0]\n", "history_scale must be three positive"),
+        ("[model.interaction]\ninteractive = false\n", "one rollout then one plan: set rounds = 1"),
+        ("[model.interaction]\nhorizon_s = 0.0\n", "horizon_s = 0 (no rollout) is the proposal only"),
+        ("[model.interaction]\ntrain_rounds = 0\n", "has only its proposal: rounds = 4 must be 0"),
+        (
+            "[model.resampler]\nenabled = false\n",
+            "reads the dense encoder tokens and makes the proposal only",
+        ),
+        ("[model.denoiser]\nrefine_queries = 6\n", "unknown key 'refine_queries'"),  # one per trained round
     ],
 )
 def test_wrong_values_are_named(tmp_path: Path, text: str, key: str) -> None:
@@ -149,3 +158,69 @@ def test_bad_toml_and_missing_file(tmp_path: Path) -> None:
 def test_model_config_round_trips_through_a_dict() -> None:
     cfg = load_pipeline(PIPELINES / "demo.toml").model
     assert model_from_dict(to_dict(cfg)) == cfg
+
+
+# ----------------------------------------------------------------------------- tags of the paper pipelines
+_TAG = re.compile(r"#\s*\[(paper|paper, [^\]]+|not in the paper[^\]]*)\]")
+
+
+def _tagged_keys(path: Path) -> list[tuple[str, str, str]]:
+    """(section, key, tag) of every key line of a pipeline file; a key without a tag fails the test."""
+    out, section = [], ""
+    for n, line in enumerate(path.read_text(encoding="utf-8").splitlines(), 1):
+        stripped = line.strip()
+        if not stripped or stripped.startswith("#"):
+            continue
+        if stripped.startswith("["):
+            section = stripped.split("]")[0].strip("[")
+            continue
+        key = stripped.split("=")[0].strip()
+        if section == "" and key in ("name", "description"):
+            continue
+        tag = _TAG.search(line)
+        assert tag, f"{path.name}:{n}: key {key} has no [paper] / [paper, ...] / [not in the paper] tag"
+        out.append((section, key, tag.group(1)))
+    return out
+
+
+def _value(cfg: object, section: str, key: str) -> object:
+    obj = cfg
+    for part in section.split("."):
+        obj = getattr(obj, part)
+    return getattr(obj, key)
+
+
+@pytest.mark.parametrize("name", ["paper_navsim", "paper_navsim_256", "paper_nuscenes"])
+def test_every_value_the_paper_pipeline_takes_from_the_paper_is_the_default(name: str) -> None:
+    path = PIPELINES / f"{name}.toml"
+    cfg, default = load_pipeline(path), pipeline_from_dict({})
+    keys = _tagged_keys(path)
+    paper = [(s, k) for s, k, tag in keys if tag == "paper"]
+    assert len(paper) >= 40
+    for section, key in paper:
+        assert _value(cfg, section, key) == _value(default, section, key), f"[{section}] {key}"
+    for section, key, tag in keys:  # a setting-specific value of the paper is not the default one
+        if tag.startswith("paper, "):
+            assert _value(cfg, section, key) != _value(default, section, key), f"[{section}] {key}"
+
+
+def test_the_paper_states_these_defaults() -> None:
+    """Values the seed states, checked against the dataclass defaults directly."""
+    m = pipeline_from_dict({}).model
+    assert m.interaction.train_hypotheses == "solver"  # a_r = G(...) in the seed's training algorithm
+    assert (m.interaction.rounds, m.interaction.horizon_s, m.interaction.interactive) == (4, 4.0, True)
+    assert (m.resampler.num_latents, m.resampler.heads, m.resampler.encoder_layers) == (16, 16, 4)
+    assert (m.denoiser.modes, m.diffusion.sample_steps, m.loss.velocity, m.loss.yaw) == (6, 5, 0.5, 0.5)
+
+
+def test_the_256_pipeline_is_the_seed_ablation_resolution() -> None:
+    a, b = load_pipeline(PIPELINES / "paper_navsim_256.toml"), load_pipeline(PIPELINES / "paper_navsim.toml")
+    assert (a.data.width, a.data.height, a.model.encoder.num_tokens) == (256, 256, 512)  # 2 x 16 x 16
+    assert to_dict(a.model.resampler) == to_dict(b.model.resampler)
+    assert to_dict(a.model.interaction) == to_dict(b.model.interaction)
+
+
+def test_the_paper_pipelines_train_mode_scores_with_anchors() -> None:
+    for name in ("paper_navsim", "paper_navsim_256", "paper_nuscenes"):
+        m = load_pipeline(PIPELINES / f"{name}.toml").model
+        assert m.denoiser.anchors and m.diffusion.truncation < 1.0, name
