@@ -93,19 +93,19 @@ class TrainedAblation:
     def cache_dir(self, name: str) -> Path:
         return self.shared / "cache" / name
 
-    def _train(self, stage: int, pipeline: PipelineConfig | Path, out: Path, **kwargs: Any) -> float:
+    def _train(self, stage: int, pipeline: PipelineConfig | Path, out: Path, **kwargs: Any) -> _Clock:
         from dawn_model.train.cli import run_stage
 
         done = (out / "final" / ckpt.STATE_FILE).exists()
-        start = time.perf_counter()
+        clock = _Clock()
         run_stage(stage, pipeline, out=out, resume=True, workers=0, device=self.device, **kwargs)
-        return 0.0 if done else time.perf_counter() - start
+        return _Clock.zero() if done else clock.stop()
 
-    def _cache(self, checkpoint: Path, level: str, out: Path) -> float:
+    def _cache(self, checkpoint: Path, level: str, out: Path) -> _Clock:
         from dawn_model.train.cache_latents import build_cache
 
         done = (out / "manifest.json").exists() and (_read_json(out / "manifest.json") or {}).get("complete")
-        start = time.perf_counter()
+        clock = _Clock()
         build_cache(
             self.data,
             checkpoint,
@@ -116,7 +116,7 @@ class TrainedAblation:
             precision=self.base.stage1.precision,
             progress=True,
         )
-        return 0.0 if done else time.perf_counter() - start
+        return _Clock.zero() if done else clock.stop()
 
     def _tokens_pipeline(self, tokens: int) -> PipelineConfig:
         from dawn_model.config import pipeline_from_dict
@@ -134,7 +134,7 @@ class TrainedAblation:
         return self._ready[name]
 
     def _make(self, name: str) -> Path:
-        t = self.timing.setdefault("shared", {})
+        t = self.timing.setdefault("shared", {})  # name -> {"wall_s", "cpu_s"} of what this run made
         if name == "stage1":
             t[name] = self._train(1, self.base, self.run_dir(name), data=self.data)
             return self.run_dir(name)
@@ -168,10 +168,11 @@ class TrainedAblation:
     def train_variant(self, v: Variant) -> Path:
         parent, cache = self.ensure(v.parent), self.ensure(v.cache)
         out = self.variant_dir(v)
-        seconds = self._train(4, v.pipeline(self.base, self.epochs), out, cache=cache, init=parent)
+        clock = self._train(4, v.pipeline(self.base, self.epochs), out, cache=cache, init=parent)
         record = _read_json(out / "ablation-time.json") or {}
-        if seconds:
-            record["train_s"] = record.get("train_s", 0.0) + seconds
+        if clock.wall_s:
+            record["train_s"] = record.get("train_s", 0.0) + clock.wall_s
+            record["train_cpu_s"] = record.get("train_cpu_s", 0.0) + clock.cpu_s
             _write_json(out / "ablation-time.json", record)
         return out
 
@@ -204,10 +205,11 @@ class TrainedAblation:
         }
         if old is not None and all(old.get(k) == val for k, val in key.items()):
             return old["row"]
-        start = time.perf_counter()
+        clock = _Clock()
         seed_everything(self.seed)
         row = Ablation(model, windows, self.protocol, self.seed).run()
-        _write_json(path, {**key, "row": row, "eval_s": time.perf_counter() - start})
+        clock.stop()
+        _write_json(path, {**key, "row": row, "eval_s": clock.wall_s, "eval_cpu_s": clock.cpu_s})
         return row
 
     def controls(self) -> dict[str, dict[str, float]]:
@@ -231,7 +233,7 @@ class TrainedAblation:
 
     # all ------------------------------------------------------------------------------------------------
     def run(self) -> dict[str, Any]:
-        start = time.perf_counter()
+        start, cpu_start = time.perf_counter(), time.process_time()
         n = len(self.variants)
         for i, v in enumerate(self.variants.values(), 1):
             _log(f"==> ablation variant {i}/{n}: {v.key} ({v.description})")
@@ -250,8 +252,13 @@ class TrainedAblation:
             "controls": controls,
             "variants": {k: self._variant_record(v) for k, v in self.variants.items()},
             "rows": {t: {label: v.key for label, v in rows.items()} for t, rows in self.tables.items()},
-            "shared_s": self.timing.get("shared", {}),
+            "shared": {
+                k: {"wall_s": c.wall_s, "cpu_s": c.cpu_s}
+                for k, c in self.timing.get("shared", {}).items()
+                if c.wall_s
+            },
             "this_run_s": time.perf_counter() - start,
+            "this_run_cpu_s": time.process_time() - cpu_start,
         }
         self.write(doc)
         return doc
@@ -266,8 +273,9 @@ class TrainedAblation:
             "parent": v.parent,
             "cache": v.cache,
             "steps": info.get("total_steps"),
-            "train_s": (_read_json(run / "ablation-time.json") or {}).get("train_s"),
+            **{k: (_read_json(run / "ablation-time.json") or {}).get(k) for k in ("train_s", "train_cpu_s")},
             "eval_s": score.get("eval_s"),
+            "eval_cpu_s": score.get("eval_cpu_s"),
         }
 
     def write(self, doc: dict[str, Any]) -> None:
@@ -284,14 +292,14 @@ class TrainedAblation:
             f"Latency: median ms to plan one window from its clip, batch 1. Definitions: {_definitions()}\n",
             markdown_trained(doc["tables"], self.protocol, horizon_a, doc["controls"]),
             "### Variants\n",
-            "| variant | definition | stage-4 steps | train s | score s |",
-            "|---|---|---:|---:|---:|",
+            "| variant | definition | stage-4 steps | train s | train CPU s | score s | score CPU s |",
+            "|---|---|---:|---:|---:|---:|---:|",
         ]
         for key, rec in doc["variants"].items():
-            cells = [rec["steps"], rec["train_s"], rec["eval_s"]]
+            cells = [rec["steps"], rec["train_s"], rec["train_cpu_s"], rec["eval_s"], rec["eval_cpu_s"]]
             shown = ["-" if c is None else (f"{c:.0f}" if isinstance(c, float) else str(c)) for c in cells]
             lines.append(f"| {key} | {rec['description']} | " + " | ".join(shown) + " |")
-        shared = ", ".join(f"{k} {v:.0f} s" for k, v in doc["shared_s"].items() if v) or "all reused"
+        shared = ", ".join(f"{k} {c['wall_s']:.0f} s" for k, c in doc["shared"].items()) or "all reused"
         minutes = doc["this_run_s"] / 60
         lines.append(f"\nShared stages and caches made in this run: {shared}. This run: {minutes:.1f} min.\n")
         self.out.mkdir(parents=True, exist_ok=True)
@@ -304,6 +312,22 @@ class TrainedAblation:
             plot_metric_vs_rounds(
                 doc["tables"]["rounds"], head, self.out / "rounds.png", f"{head} vs rounds (each trained)"
             )
+
+
+class _Clock:
+    """Wall and CPU seconds (this process, all its threads) since construction, once stopped."""
+
+    def __init__(self) -> None:
+        self._wall, self._cpu = time.perf_counter(), time.process_time()
+        self.wall_s = self.cpu_s = 0.0
+
+    def stop(self) -> _Clock:
+        self.wall_s, self.cpu_s = time.perf_counter() - self._wall, time.process_time() - self._cpu
+        return self
+
+    @classmethod
+    def zero(cls) -> _Clock:
+        return cls()
 
 
 def _definitions() -> str:
