@@ -261,6 +261,12 @@ def ablate(
     max_rounds: int = typer.Option(
         6, "--max-rounds", min=0, help="Without --train: rounds switched from K = 0 to this."
     ),
+    jobs: int = typer.Option(
+        1,
+        "--jobs",
+        min=1,
+        help="With --train: variants trained at once, each in its own process with its share of the cores.",
+    ),
     device: Optional[str] = typer.Option(None, "--device", help="cpu or cuda (default: GPU if any)."),
     seed: int = typer.Option(0, "--seed", help="Seed of the diffusion noise."),
 ) -> None:
@@ -294,6 +300,7 @@ def ablate(
             limit=limit,
             seed=seed,
             device=device,
+            jobs=jobs,
         )
         runner.run()
         typer.echo((out / "ablation.md").read_text(encoding="utf-8"))

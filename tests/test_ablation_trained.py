@@ -20,14 +20,14 @@ from tests.train_fixtures import one_thread, tiny_pipeline_text
 ARGS = ("--rounds", "1,2", "--horizons", "0,1,2", "--tokens", "4,8", "--epochs", "1", "--limit", "6")
 
 
-def _run(pipeline: Path, data: Path, out: Path) -> None:
+def _run(pipeline: Path, data: Path, out: Path, jobs: int = 1) -> None:
     from dawn_model.cli import app
 
     with one_thread():
         result = CliRunner().invoke(
             app,
             ["ablate", "--train", "--pipeline", str(pipeline), "--data", str(data), "--out", str(out)]
-            + [*ARGS, "--split", "val"],
+            + [*ARGS, "--split", "val", "--jobs", str(jobs)],
         )
     assert result.exit_code == 0, result.output
 
@@ -48,7 +48,7 @@ def ablation(tmp_path_factory, synth_dataset) -> tuple[Path, Path, Path, dict, f
     text = tiny_pipeline_text(stage1=short, stage2=short, stage3=short)
     pipeline.write_text(text.replace("future = 4\n", "future = 12\n").replace("poses = 4\n", "poses = 8\n"))
     start = time.perf_counter()
-    _run(pipeline, data, root / "out")
+    _run(pipeline, data, root / "out", jobs=2)  # the variants in two worker processes
     doc = json.loads((root / "out" / "ablation.json").read_text())
     return pipeline, data, root / "out", doc, time.perf_counter() - start
 

@@ -27,6 +27,7 @@ from pathlib import Path
 from typing import Any
 
 from dawn_data.dataset import Dataset
+from dawn_data.errors import DawnDataError
 from dawn_model.ablate import (
     DEFINITIONS,
     TABLES,
@@ -76,8 +77,10 @@ class TrainedAblation:
         limit: int | None = None,
         seed: int = 0,
         device: str | None = None,
+        jobs: int = 1,
     ) -> None:
         self.base, self.data, self.out = pipeline, Path(data), Path(out)
+        self.jobs = max(1, jobs)
         self.shared = Path(shared) if shared is not None else self.out / "shared"
         self.epochs, self.protocol, self.splits = epochs, protocol, list(splits)
         self.limit, self.seed, self.device = limit, seed, device
@@ -169,12 +172,52 @@ class TrainedAblation:
         parent, cache = self.ensure(v.parent), self.ensure(v.cache)
         out = self.variant_dir(v)
         clock = self._train(4, v.pipeline(self.base, self.epochs), out, cache=cache, init=parent)
-        record = _read_json(out / "ablation-time.json") or {}
-        if clock.wall_s:
-            record["train_s"] = record.get("train_s", 0.0) + clock.wall_s
-            record["train_cpu_s"] = record.get("train_cpu_s", 0.0) + clock.cpu_s
-            _write_json(out / "ablation-time.json", record)
+        self._record_training(v, clock.wall_s, clock.cpu_s)
         return out
+
+    def _record_training(self, v: Variant, wall_s: float, cpu_s: float) -> None:
+        out = self.variant_dir(v)
+        record = _read_json(out / "ablation-time.json") or {}
+        if wall_s:
+            record["train_s"] = record.get("train_s", 0.0) + wall_s
+            record["train_cpu_s"] = record.get("train_cpu_s", 0.0) + cpu_s
+            _write_json(out / "ablation-time.json", record)
+
+    def train_all(self) -> None:
+        """Every variant's stage 4: the shared inputs first (in this process), then the variants, ``jobs``
+        at a time in worker processes (each with its share of the cores), costliest first."""
+        variants = list(self.variants.values())
+        for v in variants:
+            self.ensure(v.parent), self.ensure(v.cache)
+        pending = [v for v in variants if not (self.variant_dir(v) / "final" / ckpt.STATE_FILE).exists()]
+        n = len(variants)
+        if self.jobs == 1 or len(pending) < 2:
+            for i, v in enumerate(variants, 1):
+                _log(f"==> ablation variant {i}/{n}: {v.key} ({v.description})")
+                self.train_variant(v)
+            return
+        import multiprocessing
+        import os
+        from concurrent.futures import ProcessPoolExecutor, as_completed
+
+        threads = max(1, (os.cpu_count() or 1) // self.jobs)
+        pending.sort(key=lambda v: _cost(v.pipeline(self.base).model), reverse=True)
+        _log(f"==> training {len(pending)} of {n} variants, {self.jobs} at a time ({threads} threads each)")
+        context = multiprocessing.get_context("spawn")
+        with ProcessPoolExecutor(
+            self.jobs, mp_context=context, initializer=_quiet_worker, initargs=(threads,)
+        ) as pool:
+            futures = {}
+            for v in pending:
+                job = (to_dict(v.pipeline(self.base, self.epochs)), self.variant_dir(v), self.ensure(v.cache))
+                futures[pool.submit(_train_job, *job, self.ensure(v.parent), self.device)] = v
+            for done, future in enumerate(as_completed(futures), 1):
+                v = futures[future]
+                result = future.result()
+                if "error" in result:
+                    raise DawnDataError(self.variant_dir(v), result["error"])
+                self._record_training(v, result["wall_s"], result["cpu_s"])
+                _log(f"==> variant {done}/{len(pending)} trained: {v.key} ({result['wall_s']:.0f} s)")
 
     # scoring --------------------------------------------------------------------------------------------
     def _windows(self, model):
@@ -235,9 +278,7 @@ class TrainedAblation:
     def run(self) -> dict[str, Any]:
         start, cpu_start = time.perf_counter(), time.process_time()
         n = len(self.variants)
-        for i, v in enumerate(self.variants.values(), 1):
-            _log(f"==> ablation variant {i}/{n}: {v.key} ({v.description})")
-            self.train_variant(v)
+        self.train_all()
         scores = {}
         for i, v in enumerate(self.variants.values(), 1):
             _log(f"==> scoring variant {i}/{n}: {v.key}")
@@ -312,6 +353,39 @@ class TrainedAblation:
             plot_metric_vs_rounds(
                 doc["tables"]["rounds"], head, self.out / "rounds.png", f"{head} vs rounds (each trained)"
             )
+
+
+def _cost(cfg) -> float:
+    """Relative cost of a variant's training step: denoiser steps plus rollout steps."""
+    icfg = cfg.interaction
+    if not icfg.uses_predictor:
+        return 1.0
+    rounds = icfg.train_rounds if icfg.interactive else 1
+    return 1.0 + rounds * (1.0 + 0.5 * cfg.rollout_steps)
+
+
+def _quiet_worker(threads: int) -> None:
+    import os
+
+    os.environ["TQDM_DISABLE"] = "1"  # the parent reports progress; bars of parallel runs would interleave
+    import torch
+
+    torch.set_num_threads(threads)
+
+
+def _train_job(pipeline: dict, out: Path, cache: Path, init: Path, device: str | None) -> dict[str, Any]:
+    """Stage 4 of one variant in a worker process: wall and CPU seconds, or the error's message."""
+    from dawn_model.config import pipeline_from_dict
+    from dawn_model.train.cli import run_stage
+
+    clock = _Clock()
+    try:
+        run_stage(4, pipeline_from_dict(pipeline), out=out, cache=cache, init=init, resume=True, workers=0,
+                  device=device)  # fmt: skip
+    except (DawnDataError, ValueError) as e:  # exceptions with custom arguments do not cross processes
+        return {"error": str(e)}
+    clock.stop()
+    return {"wall_s": clock.wall_s, "cpu_s": clock.cpu_s}
 
 
 class _Clock:
