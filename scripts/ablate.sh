@@ -6,14 +6,17 @@
 set -euo pipefail
 OUT=${DEMO_OUT:-demo_out}
 PIPELINE=${DEMO_PIPELINE:-pipelines/demo.toml}
-# stage-4 epochs of each of the 18 variants: sized so that the whole run fits 45 minutes on 2 CPU cores
-EPOCHS=${ABLATE_EPOCHS:-6}
-export OMP_NUM_THREADS=${OMP_NUM_THREADS:-2}
+# stage-4 epochs of each of the 18 variants (the demo's own stage 4 trains 24), sized so that the run fits
+# 45 minutes on 2 CPU cores after the demo (estimated 31 minutes: see the README); two variants train at a
+# time, one thread each (these small models train faster that way than one at a time on two threads)
+EPOCHS=${ABLATE_EPOCHS:-12}
+JOBS=${ABLATE_JOBS:-2}
+export OMP_NUM_THREADS=${OMP_NUM_THREADS:-1}
 if [ ! -f "$OUT/runs/stage3/final/state.json" ]; then
   echo "==> $OUT has no stage-3 run: running the demo first"
   bash scripts/demo.sh
 fi
 START=$(date +%s)
 dawn-model ablate --train --pipeline "$PIPELINE" --data "$OUT/datasets/navsim" --shared "$OUT" \
-  --out "$OUT/ablation-trained" --epochs "$EPOCHS"
+  --out "$OUT/ablation-trained" --epochs "$EPOCHS" --jobs "$JOBS"
 echo "==> trained ablations done in $(( $(date +%s) - START )) s: $OUT/ablation-trained/ablation.md"

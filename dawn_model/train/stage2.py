@@ -28,8 +28,6 @@ from dawn_model.train.latent_stage import LatentStageTask
 from dawn_model.train.lineage import freeze_all_but, prefixed, teacher_from
 from dawn_model.train.planning import PlanningTargets, denoise_step
 
-EXTRA_PREFIXES = ("decoder.", "aux_denoiser.", "aux_head.")
-
 
 class ResamplerObjective(nn.Module):
     """The resampler R with its stage-2 decoder and auxiliary planner; forward returns the stage-2 losses."""
