@@ -8,11 +8,14 @@ multi-process run.
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Optional
+from typing import TYPE_CHECKING, Optional
 
 import typer
 
 from dawn_data.errors import DawnDataError
+
+if TYPE_CHECKING:
+    from dawn_model.config import PipelineConfig
 
 
 def _fail(message: str) -> None:
@@ -120,7 +123,7 @@ def train(
 
 def run_stage(
     stage: int,
-    pipeline: Path,
+    pipeline: Path | PipelineConfig,
     data: Path | None = None,
     cache: Path | None = None,
     out: Path | None = None,

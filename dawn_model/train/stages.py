@@ -30,7 +30,12 @@ STAGES: dict[int, Stage] = {
         Stage(1, "V-JEPA 2 video pretraining", "video (--data)", "dawn_model.train.stage1:Stage1Task"),
         Stage(2, "auto-encoder resampler", "encoder-level cache", "dawn_model.train.stage2:Stage2Task"),
         Stage(3, "world predictor", "resampler-level cache", "dawn_model.train.stage3:Stage3Task"),
-        Stage(4, "joint world-action", "resampler-level cache", "dawn_model.train.stage4:Stage4Task"),
+        Stage(
+            4,
+            "joint world-action",
+            "resampler-level cache (encoder-level for a model without resampler)",
+            "dawn_model.train.stage4:Stage4Task",
+        ),
     )
 }
 
