@@ -125,6 +125,10 @@ def _setting_label(model, options: dict) -> str:
     icfg = model.cfg.interaction
     k = options.get("rounds", icfg.rounds)
     h = options.get("horizon_s", icfg.horizon_s)
+    if not icfg.interactive:
+        return f"DAWN one rollout then one plan (T_w={h:g} s)"
+    if not icfg.refines:
+        return PROPOSAL_LABEL
     off = [
         n
         for n, key in (("w/o world->action", "world_to_action"), ("w/o action->world", "action_to_world"))
@@ -184,8 +188,9 @@ def eval_command(
     z, c = encode_windows(model, windows)
     label = _setting_label(model, options)
     plans = {label: plan_windows(model, z, c, seed=seed, **options).trajectory}
-    if options.get("rounds", model.cfg.interaction.rounds) != 0:
-        # K = 0 is the proposal a_0, which no interaction switch touches.
+    if options.get("rounds", model.cfg.interaction.rounds) != 0 and model.cfg.interaction.interactive:
+        # K = 0 is the proposal a_0, which no interaction switch touches (a model trained as one rollout
+        # then one plan makes no proposal).
         plans[PROPOSAL_LABEL] = plan_windows(model, z, c, seed=seed, rounds=0).trajectory
     plans.update(baselines(windows, protocol, epochs=mlp_epochs, seed=seed))
     results = score_plans(protocol, plans, windows.scenes)

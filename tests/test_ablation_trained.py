@@ -124,3 +124,23 @@ def test_a_pipeline_that_is_not_interactive_is_refused(tmp_path):
     raw = {"model": {"interaction": {"rounds": 0, "train_rounds": 0}}}
     with pytest.raises(ValueError, match="the ablations vary a DAWN pipeline"):
         trained_tables(pipeline_from_dict(raw).model)
+
+
+@pytest.mark.parametrize(
+    ("key", "label"),
+    [
+        ("predict-then-plan-T2s", "DAWN one rollout then one plan (T_w=2 s)"),
+        ("proposal", "DAWN proposal only (K=0)"),
+    ],
+)
+def test_eval_labels_a_variant_by_what_it_was_trained_as(ablation, tmp_path, key, label):
+    from dawn_model.cli import app
+
+    _, data, out, _, _ = ablation
+    args = ["eval", "--checkpoint", out / "variants" / key, "--data", data, "--protocol", "navsim"]
+    args += ["--split", "val", "--mlp-epochs", 5, "--limit", 4, "--out", tmp_path / "r"]
+    with one_thread():
+        result = CliRunner().invoke(app, [str(a) for a in args])
+    assert result.exit_code == 0, result.output
+    rows = json.loads((tmp_path / "r.json").read_text())["results"]
+    assert set(rows) == {label, "Constant velocity", "Ego-status MLP"}
