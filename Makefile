@@ -6,7 +6,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: demo test lint install clean
+.PHONY: demo ablate test lint install clean
 
 # The range pyproject.toml's requires-python states: constraints.txt pins 3.11+ packages (polars, scipy),
 # and numpy < 2 (held by nuscenes-devkit) has no wheel for 3.13.
@@ -28,6 +28,10 @@ lint: $(STAMP)
 
 demo: $(STAMP)
 	PATH="$(abspath $(BIN)):$$PATH" bash scripts/demo.sh
+
+# the seed's ablation tables, one trained model per row, from the demo's stage 1-3 checkpoints
+ablate: $(STAMP)
+	PATH="$(abspath $(BIN)):$$PATH" bash scripts/ablate.sh
 
 clean:
 	rm -rf $(VENV) demo_out

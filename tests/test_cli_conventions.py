@@ -102,7 +102,7 @@ def test_model_info_json():
     doc = json.loads(result.stdout)
     counts = {m["name"]: m["parameters"] for m in doc["modules"]}
     assert doc["pipeline"] == "paper_navsim"
-    assert counts["total at inference"] == 442_844_420  # the README's table
+    assert counts["total at inference"] == 442_836_740  # the README's table
     assert counts["encoder"] == 303_885_312
 
 

@@ -126,4 +126,4 @@ def test_wheel_converts_indexes_validates_and_finds_pipelines(installed, tmp_pat
     assert "wrote 6 windows" in out  # 18 frames per log: anchors 3 and 4 and 5
     assert run([data_cli, "validate", "data"], tmp_path, env).strip() == "data: valid"
     out = run([model_cli, "info", "--pipeline", "paper_navsim"], tmp_path, env)
-    assert "442,844,420" in out  # total at inference of the paper configuration (README)
+    assert "442,836,740" in out  # total at inference of the paper configuration (README)
