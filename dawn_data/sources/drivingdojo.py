@@ -48,12 +48,11 @@ import re
 from dataclasses import dataclass
 from pathlib import Path, PurePosixPath
 
-import cv2
 import numpy as np
 
 from dawn_data.errors import DawnDataError, SkipLog
 from dawn_data.geometry import rotate_from_ego
-from dawn_data.jpeg import jpeg_loader
+from dawn_data.jpeg import jpeg_loader, read_jpeg_size
 from dawn_data.kinematics import causal_ego_dynamics, seconds
 from dawn_data.records import Camera, FrameRecord, LogRecord
 from dawn_data.sources.base import Source
@@ -391,11 +390,7 @@ class DrivingDojoSource(Source):
                 raise DawnDataError(path, f"camera file is not valid JSON ({e})") from None
             K, extrinsic, size = parse_camera(data, path)
         if size is None:
-            data = first_frame.read_bytes()
-            img = cv2.imdecode(np.frombuffer(data, dtype=np.uint8), cv2.IMREAD_COLOR)
-            if img is None:
-                raise DawnDataError(first_frame, "JPEG does not decode")
-            size = (img.shape[1], img.shape[0])
+            size = read_jpeg_size(first_frame)
         if K is None:
             K = nominal_intrinsics(size[0], size[1], self.hfov_deg)
             extrinsic = np.eye(4)

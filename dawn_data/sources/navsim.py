@@ -21,7 +21,6 @@ from __future__ import annotations
 import math
 import sqlite3
 import struct
-from collections.abc import Callable
 from datetime import datetime
 from functools import lru_cache
 from pathlib import Path, PurePosixPath
@@ -32,7 +31,7 @@ import shapely
 from dawn_data.commands import UNKNOWN
 from dawn_data.errors import DawnDataError
 from dawn_data.geometry import quaternion_wxyz_to_matrix, quaternion_wxyz_yaw, wrap_angle
-from dawn_data.jpeg import read_jpeg
+from dawn_data.jpeg import JpegImage, read_jpeg_size
 from dawn_data.kinematics import causal_ego_dynamics, seconds
 from dawn_data.records import Agent, Camera, FrameRecord, LogRecord, MapLayer
 from dawn_data.safe_pickle import load_pickle
@@ -385,7 +384,7 @@ class NavsimSource(Source):
             f"{self.camera} sensor2lidar_translation",
             pkl,
         )
-        height, width = read_jpeg(safe_blob_path(cam.get("data_path"), blobs, pkl)).shape[:2]
+        width, height = read_jpeg_size(safe_blob_path(cam.get("data_path"), blobs, pkl))
         return Camera(UNIFIED_CAMERA[self.camera], width, height, K, _lidar2ego(frame, pkl) @ S2L)
 
     def _cam_entry(self, frame: dict, pkl: Path, k: int) -> dict:
@@ -430,7 +429,7 @@ class NavsimSource(Source):
             ego_y=float(trans[1]),
             ego_z=float(trans[2]),
             ego_yaw=wrap_angle(float(yaw)),
-            image=_loader(image_path),
+            image=JpegImage(image_path),
             ego_vx=_finite(vx),
             ego_vy=_finite(vy),
             ego_ax=_finite(ax),
@@ -492,10 +491,6 @@ def _row(columns: dict[str, np.ndarray], k: int) -> dict[str, float]:
 
 def _finite(v: float) -> float | None:
     return float(v) if math.isfinite(v) else None
-
-
-def _loader(path: Path) -> Callable[[], np.ndarray]:
-    return lambda: read_jpeg(path)
 
 
 def _capture_date(log_name: str) -> str | None:
