@@ -1,8 +1,16 @@
 """`dawn-data convert`: any registered source -> the unified dataset.
 
-Per log (in a worker process): read the source's LogRecord, pick the 2 Hz frames, resize each
-image to the dataset size while encoding the video, and write the frames / log / map parts.
-Only one log's records (with lazily loaded pixels) are held at a time.
+Per log: read the source's LogRecord, pick the 2 Hz frames, resize each image to the dataset
+size while encoding the video, and write the frames / log / map parts. Only one log's records
+(with lazily loaded pixels) are held at a time per process.
+
+With N workers, N processes convert: this one and a pool of N - 1 spawned workers, each taking
+whole logs. A source whose index is large and whose per-log reading is cheap (nuScenes: the
+devkit's tables) sets `read_in_parent`: only this process loads the index and reads the logs'
+records, and the workers receive the records (pixels still lazy) and decode, encode and write;
+at most QUEUED_PER_WORKER records per worker wait, so memory is one index plus a few logs,
+however large the corpus and however many the workers. Other sources' workers read their logs
+themselves.
 """
 
 from __future__ import annotations
@@ -11,7 +19,7 @@ import json
 import multiprocessing as mp
 import re
 from collections.abc import Callable
-from concurrent.futures import FIRST_EXCEPTION, ProcessPoolExecutor, wait
+from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -22,7 +30,7 @@ import pyarrow as pa
 from dawn_data import __version__
 from dawn_data.errors import DawnDataError, SkipLog
 from dawn_data.geometry import wrap_angle
-from dawn_data.image import resize_cover, resized_intrinsics
+from dawn_data.image import cover_frame, resized_intrinsics
 from dawn_data.records import FrameRecord, LogRecord
 from dawn_data.resample import Resampled, resample_indices
 from dawn_data.schema import arrow_schema
@@ -162,10 +170,10 @@ def convert_log(
     video_path = parts.video(cam.name)
     with VideoWriter(video_path, options.fps, W, H) as video:
         for f in frames:
-            image = f.image()
-            if image.ndim != 3 or image.shape[2] != 3:
+            image = cover_frame(f.image, W, H)
+            if image.shape != (H, W, 3):
                 raise DawnDataError(f.image_path, f"expected an RGB image, got shape {image.shape}")
-            video.write(resize_cover(image, W, H))
+            video.write(image)
 
     K = resized_intrinsics(cam.intrinsics, cam.width, cam.height, W, H)
     split = record.split if options.split == "auto" else options.split
@@ -235,21 +243,82 @@ def _source_instance(spec: str, src: str, options: dict[str, Any]):
     return _WORKER_SOURCE[key]
 
 
-def _convert_one(spec: str, src: str, log: str, staging: str, options: ConvertOptions) -> dict[str, Any]:
-    source = _source_instance(spec, src, options.source_options)
+def _convert_one(
+    spec: str, src: str, log: str, staging: str, options: ConvertOptions, record: LogRecord | None = None
+) -> dict[str, Any]:
+    """Convert one log: `record` when the parent read it (read_in_parent), else read here."""
     try:
-        record = source.read_log(log)
+        if record is None:
+            record = _source_instance(spec, src, options.source_options).read_log(log)
         parts = LogParts(Path(staging), record.log_id)
         return {"status": "ok", "log": log, **convert_log(record, parts, options, log)}
     except SkipLog as e:
         return {"status": "skipped", "log": log, "reason": e.reason}
 
 
+QUEUED_PER_WORKER = 2  # tasks submitted ahead per pool worker, so that none waits for this process
+
+
 def _pool_context():
-    # Not fork: a parent that has decoded video (PyAV keeps codec threads) can leave forked workers
-    # hanging. Each worker loads the source's index itself, once.
-    methods = mp.get_all_start_methods()
-    return mp.get_context("forkserver" if "forkserver" in methods else "spawn")
+    """Spawned workers. Not fork: a parent that has decoded video (PyAV keeps codec threads) can
+    leave forked workers hanging. Not a fork server either: its first worker blocks this process
+    until the server has imported everything (~0.5 s), while a spawned one starts beside it as it
+    converts a log of its own; and at two workers the server's own process costs more memory than
+    sharing its imports saves (330 vs 341 MiB peak PSS converting 6 synthetic nuScenes logs)."""
+    return mp.get_context("spawn")
+
+
+def _worker_init() -> None:
+    # Parallelism comes from the processes: library thread pools would only oversubscribe the cores.
+    import cv2
+
+    cv2.setNumThreads(1)
+
+
+def _run_parallel(
+    workers: int,
+    todo: list[str],
+    task: Callable[[str], tuple | None],
+    finished: Callable[[dict[str, Any]], None],
+) -> None:
+    """Convert `todo` with `workers` processes at once: this one and a pool of `workers - 1`.
+
+    `task(log)` gives the arguments of `_convert_one` for a log (None for one it has already
+    finished: skipped while read here). The pool is kept QUEUED_PER_WORKER tasks per worker
+    ahead (a record read here is held until a worker takes it); otherwise, and for the last log,
+    this process converts the log itself, which also keeps it busy while the pool's workers
+    start. The first failure cancels what is queued and is raised.
+    """
+    import cv2
+
+    limit = QUEUED_PER_WORKER * (workers - 1)
+    threads = cv2.getNumThreads()
+    cv2.setNumThreads(1)  # as in the workers; restored below
+    pool = ProcessPoolExecutor(max_workers=workers - 1, mp_context=_pool_context(), initializer=_worker_init)
+    pending: set[Future] = set()
+    try:
+        for k, log in enumerate(todo):
+            for fut in [f for f in pending if f.done()]:
+                pending.remove(fut)
+                finished(fut.result())
+            args = task(log)
+            if args is None:
+                continue
+            if len(pending) < limit and k < len(todo) - 1:
+                pending.add(pool.submit(_convert_one, *args))
+            else:
+                finished(_convert_one(*args))
+        while pending:
+            done, pending = wait(pending, return_when=FIRST_COMPLETED)
+            for fut in done:
+                finished(fut.result())
+    except BaseException:
+        for fut in pending:
+            fut.cancel()
+        raise
+    finally:
+        pool.shutdown(wait=True)
+        cv2.setNumThreads(threads)
 
 
 def convert(
@@ -284,6 +353,7 @@ def convert(
     spec = SOURCES[source]  # workers import the class by its path, whatever registry they see
     reader = _source_instance(spec, str(src), options.source_options)
     all_logs = reader.list_logs()
+    in_parent = bool(getattr(reader, "read_in_parent", False))
     logs = select_shard(all_logs, shard)
     writer = DatasetWriter(out, resume=resume, overwrite=overwrite or resume)
     summary = ConvertSummary(out=out)
@@ -302,25 +372,24 @@ def convert(
         if progress:
             progress(len(results), len(logs), result)
 
+    staging = str(writer.staging)
+
+    def submit_args(log: str) -> tuple | None:
+        if not in_parent:
+            return (spec, str(src), log, staging, options)
+        # Read here, from the one loaded index; the record (pixels still lazy) goes to a worker.
+        try:
+            return (spec, str(src), log, staging, options, reader.read_log(log))
+        except SkipLog as e:
+            finished({"status": "skipped", "log": log, "reason": e.reason})
+            return None
+
     try:
         if workers <= 1:
             for log in todo:
-                finished(_convert_one(spec, str(src), log, str(writer.staging), options))
+                finished(_convert_one(spec, str(src), log, staging, options))
         else:
-            with ProcessPoolExecutor(max_workers=workers, mp_context=_pool_context()) as pool:
-                futures = [
-                    pool.submit(_convert_one, spec, str(src), log, str(writer.staging), options)
-                    for log in todo
-                ]
-                pending = set(futures)
-                while pending:
-                    done, pending = wait(pending, return_when=FIRST_EXCEPTION)
-                    for fut in done:
-                        if fut.exception() is not None:
-                            for other in pending:
-                                other.cancel()
-                            raise fut.exception()
-                        finished(fut.result())
+            _run_parallel(workers, todo, submit_args, finished)
     except BaseException:
         if not resume:
             writer.abort()

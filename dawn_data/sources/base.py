@@ -24,6 +24,10 @@ class Source(ABC):
 
     name: str = ""
     OPTIONS: tuple[str, ...] = ()
+    # True for a source whose index is costly to load and whose `read_log` is cheap metadata work:
+    # the converter then reads every log in its own process, from the one loaded index, and hands
+    # the records to its workers, whose frames' image loaders must therefore pickle.
+    read_in_parent: bool = False
 
     def __init__(self, root: Path, **options: object) -> None:
         self.root = Path(root)

@@ -2,7 +2,10 @@
 
 One log = one scene; one frame = one keyframe (sample, 2 Hz) of the chosen camera. The devkit
 database is loaded once per process and shared by every `NuScenesSource` on the same root and
-version, because loading the trainval tables takes tens of seconds and gigabytes of memory.
+version, because loading the trainval tables takes tens of seconds and gigabytes of memory. For
+the same reason the converter reads the logs in its own process (`read_in_parent`) and hands the
+records to its workers, which then never load the tables: a record's images are JPEG paths and
+its map layers are already clipped, so it pickles small and needs no devkit to convert.
 
 Ego dynamics are what was known at the keyframe's time. Where the corpus has the CAN bus
 expansion, velocity, acceleration and yaw rate are its latest `pose` message at or before the
@@ -127,7 +130,6 @@ def _sample_data_of_samples(root: str, version: str) -> dict[str, list[dict]]:
     return out
 
 
-@lru_cache(maxsize=8)
 def load_map(root: str, location: str):  # -> NuScenesMap | None
     """The map expansion of `location`, or None where the root has none for it."""
     from nuscenes.map_expansion.map_api import NuScenesMap, locations
@@ -143,6 +145,54 @@ def load_map(root: str, location: str):  # -> NuScenesMap | None
         raise DawnDataError(path, f"map expansion lacks layer or field {e}") from None
     except Exception as e:  # the devkit raises a bare Exception for outdated map versions
         raise DawnDataError(path, f"map expansion does not load: {e}") from None
+
+
+class MapPolygons:
+    """The drivable_area and lane polygons of one location's map expansion, with an R-tree.
+
+    What the devkit's get_records_in_patch + extract_polygon give for a region, found by an
+    R-tree query instead of a scan that rebuilds every record's polygon for every log. Polygons
+    keep the devkit's order (records in layer order, a record's polygons in token order);
+    invalid ones are repaired with buffer(0) once.
+    """
+
+    LAYERS = ("drivable_area", "lane")
+
+    def __init__(self, nmap) -> None:  # nmap: NuScenesMap
+        from shapely import STRtree
+
+        self.polygons: dict[str, list] = {}
+        self.trees: dict[str, STRtree] = {}
+        for layer in self.LAYERS:
+            polygons = []
+            for record in getattr(nmap, layer):
+                tokens = record["polygon_tokens"] if layer == "drivable_area" else [record["polygon_token"]]
+                for token in tokens:
+                    polygon = nmap.extract_polygon(token)
+                    polygons.append(polygon if polygon.is_valid else polygon.buffer(0))
+            self.polygons[layer] = polygons
+            self.trees[layer] = STRtree(polygons)
+
+    def clipped(self, region) -> list[MapLayer]:
+        """Each layer's polygons intersecting `region`, clipped to it, as WKB (empty layers left out)."""
+        layers = []
+        for layer in self.LAYERS:
+            hits = sorted(int(i) for i in self.trees[layer].query(region, predicate="intersects"))
+            wkb = []
+            for i in hits:
+                clipped = self.polygons[layer][i].intersection(region)
+                if not clipped.is_empty and clipped.area > 0:
+                    wkb.append(clipped.wkb)
+            if wkb:
+                layers.append(MapLayer(layer=layer, wkb=wkb))
+        return layers
+
+
+@lru_cache(maxsize=8)
+def map_polygons(root: str, location: str) -> MapPolygons | None:
+    """The polygon index of `location`'s map expansion (the devkit map itself is not kept)."""
+    nmap = load_map(root, location)
+    return None if nmap is None else MapPolygons(nmap)
 
 
 @lru_cache(maxsize=1)
@@ -164,15 +214,17 @@ class NuScenesSource(Source):
     name = "nuscenes"
 
     OPTIONS = ("version", "camera")
+    read_in_parent = True  # the tables load once, in the converter's process (module docstring)
 
     def __init__(self, root: Path, version: str | None = None, camera: str = "CAM_FRONT", **options: object):
         super().__init__(root, **options)
         self.version = version or detect_version(self.root)
         self.camera = camera
+        self._resolved = str(self.root.resolve())
 
     @property
     def nusc(self):  # -> NuScenes
-        return load_devkit(str(self.root.resolve()), self.version)
+        return load_devkit(self._resolved, self.version)
 
     def list_logs(self) -> list[str]:
         return sorted(scene["name"] for scene in self.nusc.scene)
@@ -228,8 +280,13 @@ class NuScenesSource(Source):
 
     def _agents(self, sample_token: str) -> list[Agent]:
         nusc, agents = self.nusc, []
-        for ann_token in nusc.get("sample", sample_token)["anns"]:
-            ann = nusc.get("sample_annotation", ann_token)
+        anns = [nusc.get("sample_annotation", t) for t in nusc.get("sample", sample_token)["anns"]]
+        if not anns:
+            return agents
+        yaws = quaternion_wxyz_yaw(
+            np.array([ann["rotation"] for ann in anns], dtype=np.float64).reshape(-1, 4)
+        )
+        for ann, yaw in zip(anns, yaws):
             w, l, h = ann["size"]
             vx, vy = self._agent_velocity(ann)
             x, y, z = ann["translation"]
@@ -243,7 +300,7 @@ class NuScenesSource(Source):
                     length=float(l),
                     width=float(w),
                     height=float(h),
-                    yaw=quaternion_wxyz_yaw(ann["rotation"]),
+                    yaw=float(yaw),
                     vx=vx,
                     vy=vy,
                 )
@@ -281,33 +338,14 @@ class NuScenesSource(Source):
 
     def _maps(self, location: str, x: np.ndarray, y: np.ndarray) -> list[MapLayer]:
         """drivable_area (and lane) polygons within MAP_BUFFER_M of the ego path, as WKB."""
-        from shapely.geometry import LineString, MultiPoint, Polygon
+        from shapely.geometry import LineString, MultiPoint
 
-        nmap = load_map(str(self.root.resolve()), location)
-        if nmap is None:
+        polygons = map_polygons(self._resolved, location)
+        if polygons is None:
             return []
         pts = np.stack([x, y], axis=1)
         path = LineString(pts) if len(pts) > 1 else MultiPoint(pts)
-        region = path.buffer(MAP_BUFFER_M)
-        records = nmap.get_records_in_patch(region.bounds, ["drivable_area", "lane"], mode="intersect")
-        layers = []
-        for layer, tokens in records.items():
-            wkb = []
-            for token in tokens:
-                record = nmap.get(layer, token)
-                polygon_tokens = (
-                    record["polygon_tokens"] if layer == "drivable_area" else [record["polygon_token"]]
-                )
-                for polygon_token in polygon_tokens:
-                    polygon: Polygon = nmap.extract_polygon(polygon_token)
-                    if not polygon.is_valid:
-                        polygon = polygon.buffer(0)
-                    clipped = polygon.intersection(region)
-                    if not clipped.is_empty and clipped.area > 0:
-                        wkb.append(clipped.wkb)
-            if wkb:
-                layers.append(MapLayer(layer=layer, wkb=wkb))
-        return layers
+        return polygons.clipped(path.buffer(MAP_BUFFER_M))
 
     def read_log(self, log: str) -> LogRecord:
         nusc = self.nusc
