@@ -1,49 +1,331 @@
-"""Conversion throughput: frames/s per source with 1 and 2 workers, against a bare loop.
+"""Conversion throughput and memory per source, with 1 and 2 workers, against the strong bare loop.
 
-The bare loop decodes the same frames with the source's own image loader (JPEG, video or MCAP
-message), resizes them and encodes them to H.264 in one process: the practical per-core limit of
-conversion on this machine. Also reports the
-unified dataset's size on disk per 1,000 frames.
+The bare loop is the per-core limit of conversion: the frames conversion keeps, decoded by the
+source's own loader the way conversion decodes them (JPEGs at the smallest libjpeg scale that
+covers the resize: `dawn_data.image.cover_frame`), resized and encoded with the converter's own
+encoder settings, in one process, timing nothing else: no index loading, metadata, Parquet or
+maps. `1w/bare` is conversion with one worker over that loop; `2w/1w` the two-worker speedup.
+
+Every timed run is a fresh Python process (libraries imported before the clock starts, the
+source's index and caches not loaded), so each pays what a `dawn-data convert` run pays,
+worker start-up included. While it runs, its process tree (converting process, workers) is
+sampled every 50 ms from /proc: `CPU s` sums the tree's CPU time; `PSS` is the peak total
+proportional set size (a shared page split between the processes that map it: the memory the
+tree occupies); `RSS` the peak plain sum of resident sizes, which counts every shared library
+once per process. Wall-clock rates depend on what else the machine runs: the load average at
+the runs' start is printed beside them, and CPU seconds are the figures to compare on a busy machine.
 
     python benchmarks/convert.py [--sources nuscenes navsim] [--logs 8] [--seconds 20]
+        [--image-size 1600x900] [--profile]
+
+`--image-size` writes the synthetic corpora at that camera size (sources whose writer takes one;
+NAVSIM's is fixed at 960x540), e.g. nuScenes' real 1600x900, where the reduced decode applies
+(the default sizes are half or a quarter of the real cameras': no libjpeg scale covers 512x288).
+`--profile` adds a per-phase breakdown of one in-process, one-worker conversion per source.
 """
 
 from __future__ import annotations
 
 import argparse
+import json
+import os
+import subprocess
+import sys
 import tempfile
+import threading
 import time
+from collections import defaultdict
 from pathlib import Path
 
-import numpy as np
-
-from dawn_data.convert import _WORKER_SOURCE, ConvertOptions, convert
-from dawn_data.image import resize_cover
-from dawn_data.resample import resample_indices
-from dawn_data.sources import get_source
-from dawn_data.synth import get_writer
-from dawn_data.video import VideoWriter
+SAMPLE_S = 0.05
+# Libraries a source's reader imports lazily: a per-process constant, imported before the clock.
+WARM_IMPORTS = {
+    "nuscenes": ["nuscenes.nuscenes", "nuscenes.map_expansion.map_api", "nuscenes.can_bus.can_bus_api"],
+}
 
 
-def bare_loop(source: str, src: Path, opts: ConvertOptions, out: Path) -> tuple[int, float]:
-    """Decode (with the source's own image loader) + resize + encode the frames conversion keeps,
-    timing nothing else: no metadata parsing, Parquet or maps."""
-    reader = get_source(source)(src)
-    n, seconds = 0, 0.0
+# ---------------------------------------------------------------------------------------------
+# Measured runs (each in a child process)
+
+
+def _warm_imports(source: str) -> None:
+    import importlib
+
+    import pyarrow.compute  # noqa: F401 - the dataset writer's, imported when it publishes
+
+    from dawn_data import convert  # noqa: F401
+    from dawn_data.sources import SOURCES
+
+    importlib.import_module(SOURCES[source].partition(":")[0])
+    for module in WARM_IMPORTS.get(source, []):
+        importlib.import_module(module)
+
+
+def run_convert(source: str, src: str, out: str, workers: int, size: tuple[int, int]) -> dict:
+    from dawn_data.convert import ConvertOptions, convert
+
+    opts = ConvertOptions(width=size[0], height=size[1])
+    c0, t0 = time.process_time(), time.perf_counter()
+    summary = convert(source, Path(src), Path(out), options=opts, workers=workers)
+    return {
+        "seconds": time.perf_counter() - t0,
+        "cpu_self": time.process_time() - c0,
+        "frames": summary.frames,
+    }
+
+
+def run_bare(source: str, src: str, out: str, workers: int, size: tuple[int, int]) -> dict:
+    """Decode (as conversion does) + resize + encode the frames conversion keeps; nothing else timed."""
+    from dawn_data.convert import ConvertOptions, select_frames
+    from dawn_data.image import cover_frame
+    from dawn_data.sources import get_source
+    from dawn_data.video import VideoWriter
+
+    opts = ConvertOptions(width=size[0], height=size[1])
+    reader = get_source(source)(Path(src))
+    n, seconds, cpu = 0, 0.0, 0.0
+    Path(out).mkdir(parents=True, exist_ok=True)
     for k, log in enumerate(reader.list_logs()):
-        frames = sorted(reader.read_log(log).frames, key=lambda f: f.timestamp_us)
-        keep = resample_indices(np.array([f.timestamp_us for f in frames]), opts.fps, opts.tolerance).indices
-        t0 = time.perf_counter()
-        with VideoWriter(out / f"{k}.mp4", opts.fps, opts.width, opts.height) as w:
-            for i in keep:
-                w.write(resize_cover(frames[i].image(), opts.width, opts.height))
+        frames, _ = select_frames(reader.read_log(log), opts)
+        c0, t0 = time.process_time(), time.perf_counter()
+        with VideoWriter(Path(out) / f"{k}.mp4", opts.fps, opts.width, opts.height) as w:
+            for f in frames:
+                w.write(cover_frame(f.image, opts.width, opts.height))
         seconds += time.perf_counter() - t0
-        n += len(keep)
-    return n, seconds
+        cpu += time.process_time() - c0
+        n += len(frames)
+    return {"seconds": seconds, "cpu_self": cpu, "frames": n}
+
+
+def child_main(spec: str) -> None:
+    job = json.loads(spec)
+    _warm_imports(job["source"])
+    print("READY", flush=True)
+    sys.stdin.readline()  # the sampler has the baseline: start
+    fn = {"convert": run_convert, "bare": run_bare}[job["kind"]]
+    result = fn(job["source"], job["src"], job["out"], job["workers"], tuple(job["size"]))
+    print("RESULT " + json.dumps(result), flush=True)
+
+
+# ---------------------------------------------------------------------------------------------
+# Process-tree sampling
+
+
+def _tree(pid: int) -> list[int]:
+    pids, stack = [], [pid]
+    while stack:
+        p = stack.pop()
+        pids.append(p)
+        try:
+            for task in os.listdir(f"/proc/{p}/task"):
+                with open(f"/proc/{p}/task/{task}/children") as f:
+                    stack.extend(int(c) for c in f.read().split())
+        except OSError:
+            continue
+    return pids
+
+
+def _memory_kib(pid: int) -> tuple[int, int]:
+    rss = pss = 0
+    with open(f"/proc/{pid}/smaps_rollup") as f:
+        for line in f:
+            if line.startswith("Rss:"):
+                rss = int(line.split()[1])
+            elif line.startswith("Pss:"):
+                pss = int(line.split()[1])
+    return rss, pss
+
+
+def _cpu_s(pid: int) -> float:
+    with open(f"/proc/{pid}/stat") as f:
+        fields = f.read().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")  # utime + stime
+
+
+class TreeSampler(threading.Thread):
+    """Peak total RSS / PSS of a process tree, and the CPU time of its descendants."""
+
+    def __init__(self, root: int) -> None:
+        super().__init__(daemon=True)
+        self.root, self.stop = root, threading.Event()
+        self.peak_rss = self.peak_pss = 0
+        self.cpu: dict[int, float] = {}
+        self.processes = 1
+
+    def sample(self) -> None:
+        rss = pss = 0
+        pids = _tree(self.root)
+        self.processes = max(self.processes, len(pids))
+        for pid in pids:
+            try:
+                r, p = _memory_kib(pid)
+                if pid != self.root:
+                    self.cpu[pid] = _cpu_s(pid)
+            except OSError:  # exited between listing and reading
+                continue
+            rss, pss = rss + r, pss + p
+        self.peak_rss, self.peak_pss = max(self.peak_rss, rss), max(self.peak_pss, pss)
+
+    def run(self) -> None:
+        while not self.stop.wait(SAMPLE_S):
+            self.sample()
+
+
+def measure(kind: str, source: str, src: Path, out: Path, workers: int, size: tuple[int, int]) -> dict:
+    job = {"kind": kind, "source": source, "src": str(src), "out": str(out), "workers": workers, "size": size}
+    env = dict(os.environ, PYTHONUNBUFFERED="1")
+    proc = subprocess.Popen(
+        [sys.executable, __file__, "--child", json.dumps(job)],
+        stdin=subprocess.PIPE,
+        stdout=subprocess.PIPE,
+        text=True,
+        env=env,
+    )
+    if proc.stdout.readline().strip() != "READY":
+        raise RuntimeError(f"{kind} run of {source} did not start")
+    sampler = TreeSampler(proc.pid)
+    base = _memory_kib(proc.pid)
+    load = os.getloadavg()[0]
+    sampler.start()
+    proc.stdin.write("go\n")
+    proc.stdin.flush()
+    line = proc.stdout.readline()
+    sampler.sample()
+    sampler.stop.set()
+    sampler.join()
+    proc.wait()
+    if proc.returncode or not line.startswith("RESULT "):
+        raise RuntimeError(f"{kind} run of {source} with {workers} worker(s) failed (exit {proc.returncode})")
+    result = json.loads(line[len("RESULT ") :])
+    result["cpu"] = result["cpu_self"] + sum(sampler.cpu.values())
+    result.update(
+        peak_rss_mib=sampler.peak_rss / 1024,
+        peak_pss_mib=sampler.peak_pss / 1024,
+        base_pss_mib=base[1] / 1024,
+        processes=sampler.processes,
+        load=load,
+    )
+    return result
+
+
+# ---------------------------------------------------------------------------------------------
+# Per-phase profile (in process)
+
+
+def profile(source: str, src: Path, out: Path, size: tuple[int, int]) -> dict[str, float]:
+    """CPU seconds per phase of one in-process, one-worker conversion (each phase wrapped in a timer)."""
+    import dawn_data.convert as conv
+    import dawn_data.image as image
+    import dawn_data.jpeg as jpeg
+    from dawn_data.sources import get_source
+    from dawn_data.video import VideoWriter
+
+    _warm_imports(source)
+    spent: dict[str, float] = defaultdict(float)
+
+    def timed(name, fn):
+        def wrapper(*args, **kwargs):
+            t0 = time.process_time()
+            try:
+                return fn(*args, **kwargs)
+            finally:
+                spent[name] += time.process_time() - t0
+
+        return wrapper
+
+    cls = get_source(source)
+    saved = [
+        (conv, "cover_frame"),
+        (jpeg, "resize_cover"),
+        (image, "resize_cover"),
+        (conv, "write_table_atomic"),
+        (conv, "write_json_atomic"),
+        (VideoWriter, "write"),
+        (VideoWriter, "close"),
+        (cls, "read_log"),
+        (cls, "list_logs"),
+        (cls, "__init__"),
+    ]
+    originals = [getattr(obj, name) for obj, name in saved]
+    names = ["decode+resize", "resize", "resize", "parquet", "parquet", "encode", "encode", "read_log"]
+    names += ["index", "index"]
+    for (obj, attr), fn, name in zip(saved, originals, names):
+        setattr(obj, attr, timed(name, fn))
+    try:
+        t0 = time.process_time()
+        summary = conv.convert(
+            source, src, out, options=conv.ConvertOptions(width=size[0], height=size[1]), workers=1
+        )
+        total = time.process_time() - t0
+    finally:
+        for (obj, attr), fn in zip(saved, originals):
+            setattr(obj, attr, fn)
+    phases = {
+        "index": spent["index"],
+        "read_log": spent["read_log"],
+        "decode": spent["decode+resize"] - spent["resize"],
+        "resize": spent["resize"],
+        "encode": spent["encode"],
+        "parquet": spent["parquet"],
+    }
+    phases["other"] = total - sum(phases.values())
+    phases["total"] = total
+    phases["frames"] = summary.frames
+    return phases
+
+
+def worker_start_seconds() -> float:
+    """Wall time from nothing to a spawned conversion worker that has run a task."""
+    code = (
+        "import time, concurrent.futures as cf; from dawn_data import convert as c; t0 = time.perf_counter();"
+        "p = cf.ProcessPoolExecutor(1, mp_context=c._pool_context(), initializer=c._worker_init);"
+        "p.submit(int).result(); print(time.perf_counter() - t0); p.shutdown()"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    return float(out.stdout.strip().splitlines()[-1])
+
+
+# ---------------------------------------------------------------------------------------------
+
+
+HEADER = (
+    f"{'source':<11} {'frames':>6} | {'1 worker':>9} {'2 workers':>9} {'bare loop':>9} | {'1w/bare':>7} "
+    f"{'2w/1w':>5} | {'CPU s: 1w':>9} {'2w':>5} {'bare':>5} {'1w/bare':>7} {'2w bound':>8} | "
+    f"{'PSS MiB: 1w':>11} {'2w':>5} {'2w/1w':>5} | {'RSS MiB: 1w':>11} {'2w':>5} | "
+    f"{'MiB/1k fr':>9} {'load':>5}"
+)
+
+
+def row_text(source: str, one: dict, two: dict, bare: dict, mib_per_1k: float) -> str:
+    """One table row. `2w bound` = 2 x CPU(1w) / CPU(2w): the most two workers could gain on two
+    otherwise idle cores, given the CPU time the two-worker run spent in all."""
+    r1, r2, rb = (run["frames"] / run["seconds"] for run in (one, two, bare))
+    pss1, pss2 = one["peak_pss_mib"], two["peak_pss_mib"]
+    load = max(run["load"] for run in (one, two, bare))
+    return (
+        f"{source:<11} {one['frames']:>6} | {r1:>7.1f}/s {r2:>7.1f}/s {rb:>7.1f}/s | {r1 / rb:>7.2f} "
+        f"{r2 / r1:>5.2f} | {one['cpu']:>9.2f} {two['cpu']:>5.2f} {bare['cpu']:>5.2f} "
+        f"{bare['cpu'] / one['cpu']:>7.2f} {2 * one['cpu'] / two['cpu']:>8.2f} | "
+        f"{pss1:>11.0f} {pss2:>5.0f} {pss2 / pss1:>5.2f} | {one['peak_rss_mib']:>11.0f} "
+        f"{two['peak_rss_mib']:>5.0f} | {mib_per_1k:>9.2f} {load:>5.2f}"
+    )
 
 
 def disk_bytes(path: Path) -> int:
     return sum(p.stat().st_size for p in path.rglob("*") if p.is_file())
+
+
+def write_corpus(
+    source: str, out: Path, logs: int, seconds: float, image_size: tuple[int, int] | None
+) -> str:
+    """Write the synthetic corpus in a child process (its memory stays out of the measurements)."""
+    kwargs = "" if image_size is None or source == "navsim" else f", image_size={tuple(image_size)!r}"
+    code = (
+        "from dawn_data.synth import get_writer;"
+        f"get_writer({source!r})({str(out)!r}, logs={logs}, seconds={seconds}, seed=0{kwargs})"
+    )
+    subprocess.run([sys.executable, "-c", code], check=True)
+    return "960x540 (fixed)" if source == "navsim" and image_size else ""
 
 
 def main() -> None:
@@ -51,35 +333,44 @@ def main() -> None:
     ap.add_argument("--sources", nargs="+", default=["nuscenes", "navsim"])
     ap.add_argument("--logs", type=int, default=8)
     ap.add_argument("--seconds", type=float, default=20.0)
-    args = ap.parse_args()
-    opts = ConvertOptions()
-    print(
-        f"{'source':<10} {'frames':>7} {'1 worker':>10} {'2 workers':>10} {'bare loop':>10} {'ratio 1w':>9} "
-        f"{'MiB/1k fr':>10}"
+    ap.add_argument("--size", default="512x256", help="dataset frame size WIDTHxHEIGHT (default 512x256)")
+    ap.add_argument(
+        "--image-size", default=None, help="synthetic camera size WIDTHxHEIGHT (default: each writer's)"
     )
+    ap.add_argument("--profile", action="store_true", help="also print a per-phase profile per source")
+    ap.add_argument("--child", help=argparse.SUPPRESS)
+    args = ap.parse_args()
+    if args.child:
+        child_main(args.child)
+        return
+    from dawn_data.convert import parse_size
+
+    size = parse_size(args.size)
+    image_size = parse_size(args.image_size) if args.image_size else None
+    print(f"{os.cpu_count()} CPUs; load average at start {' '.join(f'{x:.2f}' for x in os.getloadavg())}")
+    print(HEADER)
+    profiles = {}
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
         for source in args.sources:
             src = tmp / f"raw-{source}"
-            get_writer(source)(src, logs=args.logs, seconds=args.seconds, seed=0)
+            note = write_corpus(source, src, args.logs, args.seconds, image_size)
             # Untimed warm-up: the first read of a corpus pays for cold file caches, not conversion.
-            convert(source, src, tmp / f"warm-{source}", options=opts, workers=1)
-            rates = {}
-            for workers in (1, 2):
-                out = tmp / f"ds-{source}-{workers}"
-                _WORKER_SOURCE.clear()  # every run pays for loading the source's index
-                t0 = time.perf_counter()
-                summary = convert(source, src, out, options=opts, workers=workers)
-                rates[workers] = summary.frames / (time.perf_counter() - t0)
-            bare_dir = tmp / f"bare-{source}"
-            bare_dir.mkdir()
-            n, secs = bare_loop(source, src, opts, bare_dir)
-            bare = n / secs
-            size = disk_bytes(tmp / f"ds-{source}-1") / summary.frames * 1000 / 2**20
-            print(
-                f"{source:<10} {summary.frames:>7} {rates[1]:>8.1f}/s {rates[2]:>8.1f}/s {bare:>8.1f}/s "
-                f"{rates[1] / bare:>9.2f} {size:>10.2f}"
-            )
+            measure("convert", source, src, tmp / f"warm-{source}", 1, size)
+            runs = {w: measure("convert", source, src, tmp / f"ds-{source}-{w}", w, size) for w in (1, 2)}
+            bare = measure("bare", source, src, tmp / f"bare-{source}", 1, size)
+            mib = disk_bytes(tmp / f"ds-{source}-1") / runs[1]["frames"] * 1000 / 2**20
+            print(row_text(source, runs[1], runs[2], bare, mib) + f"  {note}", flush=True)
+            if args.profile:
+                profiles[source] = profile(source, src, tmp / f"prof-{source}", size)
+                profiles[source]["worker start"] = worker_start_seconds()
+    print(f"load average at end {' '.join(f'{x:.2f}' for x in os.getloadavg())}")
+    if profiles:
+        print("\nper-phase profile, one worker in process (CPU seconds; `index` = source init + list_logs;")
+        print("worker start = wall seconds until a spawned worker has run a task):")
+        for source, phases in profiles.items():
+            frames = phases.pop("frames")
+            print(f"{source:<11} {frames:>4} frames  " + "  ".join(f"{k} {v:.2f}" for k, v in phases.items()))
 
 
 if __name__ == "__main__":
