@@ -13,6 +13,9 @@ class DawnDataError(Exception):
         self.problem = problem
         super().__init__(f"{self.path}: {problem}" if self.path else problem)
 
+    def __reduce__(self):  # raised in a worker process, it reaches the converting one whole
+        return type(self), (self.path, self.problem)
+
 
 class SkipLog(Exception):
     """A log that cannot be used (e.g. empty) while the rest of the corpus can: skipped and reported."""
@@ -21,3 +24,6 @@ class SkipLog(Exception):
         self.log = log
         self.reason = reason
         super().__init__(f"{log}: {reason}")
+
+    def __reduce__(self):
+        return type(self), (self.log, self.reason)

@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 from dawn_data import sources
+from dawn_data.errors import DawnDataError
 from dawn_data.records import Agent, Camera, FrameRecord, LogRecord
 from dawn_data.sources.base import Source
 
@@ -23,7 +24,7 @@ class PatternSource(Source):
     """Logs of a straight drive at 10 Hz with one agent; frame k's image is pattern_image(k)."""
 
     name = "pattern"
-    OPTIONS = ("hz",)
+    OPTIONS = ("hz", "broken")  # broken=LOG: that log's reading fails as a corrupt image would
     LOGS = {"log-a": 60, "log-b": 45, "log-short": 6, "log-empty": 0}
 
     def list_logs(self) -> list[str]:
@@ -31,6 +32,8 @@ class PatternSource(Source):
 
     def read_log(self, log: str) -> LogRecord:
         n = self.LOGS[log]
+        if self.options.get("broken") == log:
+            raise DawnDataError(self.root / log / "0003.jpg", "corrupt JPEG")
         hz = float(self.options.get("hz", 10.0))
         speed = 5.0
         K = np.array([[160.0, 0, 159.5], [0, 160.0, 89.5], [0, 0, 1]])

@@ -141,7 +141,17 @@ def test_failed_conversion_leaves_nothing(pattern_source, tmp_path, monkeypatch)
     assert not out.exists() and not staging_dir(out).exists()
 
 
-@pytest.mark.parametrize("workers", [2])
+@pytest.mark.parametrize("broken", ["log-a", "log-short"])
+def test_a_failure_in_a_worker_or_in_the_converting_process_leaves_nothing(pattern_source, tmp_path, broken):
+    # With 3 workers and 4 logs, log-a goes to a pool worker and log-short, the last, is converted
+    # by the converting process itself.
+    out = tmp_path / "ds"
+    with pytest.raises(DawnDataError, match="0003.jpg: corrupt JPEG"):
+        _convert(pattern_source, out, workers=3, opts={"source_options": {"broken": broken}})
+    assert not out.exists() and not staging_dir(out).exists()
+
+
+@pytest.mark.parametrize("workers", [2, 3])
 def test_parallel_equals_serial(pattern_source, tmp_path, workers):
     a, b = tmp_path / "a", tmp_path / "b"
     _convert(pattern_source, a)
