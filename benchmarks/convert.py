@@ -21,7 +21,8 @@ the runs' start is printed beside them, and CPU seconds are the figures to compa
 `--image-size` writes the synthetic corpora at that camera size (sources whose writer takes one;
 NAVSIM's is fixed at 960x540), e.g. nuScenes' real 1600x900, where the reduced decode applies
 (the default sizes are half or a quarter of the real cameras': no libjpeg scale covers 512x288).
-`--profile` adds a per-phase breakdown of one in-process, one-worker conversion per source.
+`--profile` adds a per-phase breakdown of one in-process, one-worker conversion per source;
+`--repeat N` runs every configuration N times and prints medians (for a busy machine).
 """
 
 from __future__ import annotations
@@ -29,6 +30,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import statistics
 import subprocess
 import sys
 import tempfile
@@ -208,6 +210,15 @@ def measure(kind: str, source: str, src: Path, out: Path, workers: int, size: tu
     return result
 
 
+def median_run(repeat: int, kind: str, source: str, src: Path, out: Path, workers: int, size) -> dict:
+    """`measure` `repeat` times (a fresh output folder each); every figure is the median over them."""
+    runs = []
+    for k in range(max(1, repeat)):
+        target = out if k == 0 else out.with_name(f"{out.name}-{k}")
+        runs.append(measure(kind, source, src, target, workers, size))
+    return {key: statistics.median(r[key] for r in runs) for key in runs[0]}
+
+
 # ---------------------------------------------------------------------------------------------
 # Per-phase profile (in process)
 
@@ -303,7 +314,7 @@ def row_text(source: str, one: dict, two: dict, bare: dict, mib_per_1k: float) -
     pss1, pss2 = one["peak_pss_mib"], two["peak_pss_mib"]
     load = max(run["load"] for run in (one, two, bare))
     return (
-        f"{source:<11} {one['frames']:>6} | {r1:>7.1f}/s {r2:>7.1f}/s {rb:>7.1f}/s | {r1 / rb:>7.2f} "
+        f"{source:<11} {int(one['frames']):>6} | {r1:>7.1f}/s {r2:>7.1f}/s {rb:>7.1f}/s | {r1 / rb:>7.2f} "
         f"{r2 / r1:>5.2f} | {one['cpu']:>9.2f} {two['cpu']:>5.2f} {bare['cpu']:>5.2f} "
         f"{bare['cpu'] / one['cpu']:>7.2f} {2 * one['cpu'] / two['cpu']:>8.2f} | "
         f"{pss1:>11.0f} {pss2:>5.0f} {pss2 / pss1:>5.2f} | {one['peak_rss_mib']:>11.0f} "
@@ -338,6 +349,9 @@ def main() -> None:
         "--image-size", default=None, help="synthetic camera size WIDTHxHEIGHT (default: each writer's)"
     )
     ap.add_argument("--profile", action="store_true", help="also print a per-phase profile per source")
+    ap.add_argument(
+        "--repeat", type=int, default=1, help="runs per configuration; each figure is the median (default 1)"
+    )
     ap.add_argument("--child", help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args.child:
@@ -357,8 +371,11 @@ def main() -> None:
             note = write_corpus(source, src, args.logs, args.seconds, image_size)
             # Untimed warm-up: the first read of a corpus pays for cold file caches, not conversion.
             measure("convert", source, src, tmp / f"warm-{source}", 1, size)
-            runs = {w: measure("convert", source, src, tmp / f"ds-{source}-{w}", w, size) for w in (1, 2)}
-            bare = measure("bare", source, src, tmp / f"bare-{source}", 1, size)
+            runs = {
+                w: median_run(args.repeat, "convert", source, src, tmp / f"ds-{source}-{w}", w, size)
+                for w in (1, 2)
+            }
+            bare = median_run(args.repeat, "bare", source, src, tmp / f"bare-{source}", 1, size)
             mib = disk_bytes(tmp / f"ds-{source}-1") / runs[1]["frames"] * 1000 / 2**20
             print(row_text(source, runs[1], runs[2], bare, mib) + f"  {note}", flush=True)
             if args.profile:
