@@ -30,11 +30,11 @@ import numpy as np
 import torch
 
 from dawn_data.dataset import Dataset
+from dawn_data.targets import window_targets
 from dawn_model.ablate import Variant
 from dawn_model.config import load_pipeline
 from dawn_model.evaluate import encode_windows, eval_windows, load_dawn, plan_windows
 from dawn_model.train.ablation import TrainedAblation
-from dawn_model.train.windows import window_targets
 
 SCHEMES = {
     "before (no anchors)": {

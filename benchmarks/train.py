@@ -22,19 +22,17 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from torch.utils.data import DataLoader
 
 from dawn_data.convert import ConvertOptions, convert
 from dawn_data.dataset import Dataset
 from dawn_data.synth import get_writer
-from dawn_data.windows import build_index
+from dawn_data.window_dataset import WindowDataset, WindowLoader
+from dawn_data.windows import build_index, find_windows
 from dawn_model.config import load_pipeline
 from dawn_model.train.cache_latents import build_cache
 from dawn_model.train.cli import run_stage
 from dawn_model.train.distributed import DistEnv, ShardedBatchSampler
 from dawn_model.train.logging import read_metrics
-from dawn_model.train.video_data import WindowClips, collate_clips, fork_safe_iter, fork_safe_worker_init
-from dawn_model.train.windows import find_windows
 
 
 def steady_rate(run: Path, batch: int) -> tuple[float, float]:
@@ -45,24 +43,19 @@ def steady_rate(run: Path, batch: int) -> tuple[float, float]:
 
 
 def loader_rate(dataset: Dataset, history: int, future: int, workers: int, batch: int, clips: int) -> float:
-    windows, _ = find_windows(dataset, history, future)
-    data = WindowClips(dataset, windows, history)
+    """Stage 1's loader: WindowDataset's clips through the training loop's WindowLoader."""
+    data = WindowDataset(dataset.root, history, future, fields=["clip"])
     steps = max(1, clips // batch)
     sampler = ShardedBatchSampler(len(data), batch, 0, DistEnv(), steps)
-    loader = DataLoader(
-        data,
-        batch_sampler=sampler,
-        collate_fn=collate_clips,
-        num_workers=workers,
-        prefetch_factor=4 if workers else None,
-        worker_init_fn=fork_safe_worker_init,
+    loader = WindowLoader(
+        data, batch_sampler=sampler, num_workers=workers, prefetch_factor=4 if workers else None
     )
-    it = fork_safe_iter(loader)
+    it = iter(loader)
     next(it)  # worker start-up and the first open of each video are not throughput
     t0 = time.perf_counter()
     n = 0
-    for _, batch_clips in it:
-        n += batch_clips.shape[0]
+    for b in it:
+        n += b["clip"].shape[0]
     return n / max(time.perf_counter() - t0, 1e-9)
 
 
@@ -142,7 +135,7 @@ def main() -> None:
         )
         for workers in (0, 1, 2):
             rate = loader_rate(ds, d.history, d.future, workers, 16, args.clips)
-            print(f"  WindowClips, {workers} worker(s)       {rate:7.1f} clips/s")
+            print(f"  WindowDataset, {workers} worker(s)     {rate:7.1f} clips/s")
 
 
 if __name__ == "__main__":

@@ -2,9 +2,9 @@
 
 The converter writes, per frame, the ego's velocity, acceleration and yaw rate (`EGO_STATUS_COLUMNS`,
 ego frame; schemas/frames.json gives each one's provenance per source: measured at the frame's time
-or derived from earlier samples only). Every consumer reads them through this module: training
-(`dawn_model.train.windows`), the evaluation scenes and baselines (`dawn_model.eval`), and the
-NAVSIM agent adapter, which turns NAVSIM's `AgentInput` into the same frame arrays first
+or derived from earlier samples only). Every consumer reads them through this module: the window
+targets of training and `WindowDataset` (`dawn_data.targets`), the evaluation scenes and baselines,
+and the NAVSIM agent adapter, which turns NAVSIM's `AgentInput` into the same frame arrays first
 (`navsim_frames`). No consumer fills, smooths or re-derives a value, so a model sees the same
 numbers in training, in-repo evaluation and NAVSIM's official evaluation. A value the source lacks
 stays NaN (the model's condition encoder flags it as missing).

@@ -3,7 +3,7 @@
 A frame that the converter will shrink is decoded at the smallest of libjpeg's DCT-domain scales
 (1/2, 1/4, 1/8: OpenCV's reduced read modes) that still covers the size it is shrunk to, which
 skips most of the inverse DCT, chroma upsampling and colour conversion, and then resized the
-rest of the way. Measured on a 1600x900 texture with a photograph's 1/f spectrum (tests/test_jpeg.py):
+rest of the way. Measured on a 1600x900 texture with a photograph's 1/f spectrum (tests/data/test_jpeg.py):
 the 1/2 and 1/4 decodes equal a full decode + area average to that size at 42 and 46 dB PSNR;
 the whole path to 512x256 differs from a full decode + one resize by 2.5 grey levels on average
 (38 dB, max 17), which is what resizing in two steps costs by itself (a full decode resized to

@@ -1,7 +1,7 @@
 """Folders that ship with the packages: the schemas (and the model's pipeline recipes).
 
 They live once, at the repository's top level. A wheel carries them inside the package
-(`setup.py` maps `schemas/` to `dawn_data/schemas/`, `pipelines/` to `dawn_model/pipelines/`), so an
+(`setup.py` maps `schemas/` to `dawn_data/schemas/` and `pipelines/` into the model package), so an
 installed package and a checkout read the very same files: the package's own copy when installed,
 the top-level folder beside the package in a checkout.
 """

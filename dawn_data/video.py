@@ -3,7 +3,7 @@
 Frame k of a log is the k-th frame of its video: the writer stamps frame k with pts = k in a
 time base of 1/fps, and encodes without B-frames so decode order equals presentation order.
 The reader seeks to the keyframe at or before the wanted pts and decodes forward, which makes
-random access frame-exact (tests/test_video.py) while keeping sequential reads cheap. Colour
+random access frame-exact (tests/data/test_video.py) while keeping sequential reads cheap. Colour
 conversion runs on the calling thread (threads=1): a scaler thread pool would not survive a fork
 into DataLoader workers.
 """

@@ -30,13 +30,12 @@ window. Every offset must fall on a frame (a multiple of 1 / fps, within `tolera
 window: from -(history - 1) / fps to future / fps. By default the clip and the history poses are the
 window's `history` frames and the future poses its `future` frames.
 
-The per-window conditions and targets come from the functions training uses
-(`dawn_model.train.windows.window_targets`, `dawn_data.targets.poses_in_frame`), the boxes and map
-polygons through the evaluation scenes' frame transforms (`dawn_model.eval.scenes`), and the video
-readers from the training clip loader (`dawn_model.train.video_data`): one pool of open readers per
-process, opened lazily inside the worker, never carried through a fork or a pickle. `WindowLoader` is a
-DataLoader that forks its workers the same way training does (`fork_safe_iter`,
-`fork_safe_worker_init`).
+The per-window conditions and targets come from the functions DAWN's training reads its windows
+with (`dawn_data.targets.window_targets`, `dawn_data.ego_status`), the boxes and map polygons through
+the frame transforms the evaluation scenes use (`dawn_data.anchor_frame`), and the clips through one
+pool of open video readers per process (`dawn_data.reader_pool`), opened lazily inside the worker and
+never carried through a fork or a pickle. `WindowLoader` is a DataLoader that forks its workers the
+same way training does (`fork_safe_iter`, `fork_safe_worker_init`).
 
 This module imports torch; the conversion path (`dawn-data convert`, `dawn_data.dataset`) never does.
 """
@@ -56,12 +55,13 @@ import torch
 from torch.utils.data import DataLoader
 from torch.utils.data import Dataset as TorchDataset
 
+from dawn_data.anchor_frame import MAP_CLIP_M, MAP_LAYERS, boxes_in_frame, geoms_in_frame
 from dawn_data.dataset import Dataset
-from dawn_data.targets import poses_in_frame
-from dawn_model.config import ConditioningConfig
-from dawn_model.eval.scenes import MAP_CLIP_M, MAP_LAYERS, _boxes_in_frame, _geoms_in_frame
-from dawn_model.train.video_data import WindowClips, fork_safe_iter, fork_safe_worker_init
-from dawn_model.train.windows import find_windows, select_split, window_targets
+from dawn_data.ego_status import EGO_STATUS_COLUMNS
+from dawn_data.errors import DawnDataError
+from dawn_data.reader_pool import ProcessReaders, fork_safe_iter, fork_safe_worker_init
+from dawn_data.targets import WindowTargets, poses_in_frame, window_targets
+from dawn_data.windows import find_windows, select_split
 
 FIELDS = ("clip", "ego_status", "command", "history_poses", "future_poses", "agents", "bev")
 DEFAULT_FIELDS = ("clip", "ego_status", "command", "history_poses", "future_poses", "agents")
@@ -78,10 +78,16 @@ class WindowDataset(TorchDataset):
         split: "train", "val", "test", or None / "all" for every window.
         fields: which of `FIELDS` to return (default: all but `bev`).
         delta_s: seconds relative to the anchor for `clip`, `history_poses` and `future_poses`.
-        ego_features, history_poses: the ego-status vector, as the model's `[model.conditioning]`
-            (default: its defaults).
+        ego_features, history_poses: the ego-status vector, as DAWN's `[model.conditioning]`
+            (default: `EGO_STATUS_COLUMNS` and no past poses, DAWN's defaults too).
         max_agents: rows of `agents` (the nearest boxes within `agent_radius_m` are kept).
         bev_layers, bev_range_m, bev_resolution_m: the raster: map layers, half-width and cell size.
+        windows: windows to serve instead of the index that `history`, `future` and `stride` find
+            (at least the columns window_id, log_id, anchor_frame, split), e.g. the windows a latent
+            cache holds; each must span `history` + `future` frames of its log. `split` still applies.
+
+    `targets` holds every window's ego status, command and `future` poses as arrays (None when no
+    field needs them): what the `ego_status`, `command` and `future_poses` fields index.
     """
 
     def __init__(
@@ -102,6 +108,7 @@ class WindowDataset(TorchDataset):
         bev_range_m: float = 32.0,
         bev_resolution_m: float = 0.5,
         max_open_videos: int = 32,
+        windows: pl.DataFrame | None = None,
     ) -> None:
         self.dataset = Dataset(root)
         self.fields = tuple(DEFAULT_FIELDS if fields is None else fields)
@@ -109,12 +116,17 @@ class WindowDataset(TorchDataset):
         if unknown:
             raise ValueError(f"unknown fields {unknown}; WindowDataset fields are {', '.join(FIELDS)}")
         self.history, self.future = history, future
-        windows, self.stride = find_windows(self.dataset, history, future, stride)
+        if windows is None:
+            windows, self.stride = find_windows(self.dataset, history, future, stride)
+        else:
+            self._check_windows(windows)
+            self.stride = stride
         self.windows = select_split(windows, split)
         self.fps = self.dataset.fps
         self.offsets = self._frame_offsets(delta_s or {}, tolerance_s)
         self.offsets_s = {k: [o / self.fps for o in v] for k, v in self.offsets.items()}
-        self.ego_features = list(ConditioningConfig().ego_features if ego_features is None else ego_features)
+        self.ego_features = list(EGO_STATUS_COLUMNS if ego_features is None else ego_features)
+        self.history_poses = history_poses
         self.max_agents, self.agent_radius_m = max_agents, agent_radius_m
         self.bev_layers, self.bev_range_m, self.bev_resolution_m = (
             tuple(bev_layers),
@@ -126,12 +138,41 @@ class WindowDataset(TorchDataset):
         self.window_ids = self.windows["window_id"].to_list()
         self.log_ids = self.windows["log_id"].to_list()
         self.anchors = self.windows["anchor_frame"].to_numpy().astype(np.int64)
-        targets = window_targets(self.dataset, self.windows, self.ego_features, future, history_poses)
-        self.ego_status, self.command = targets.ego_status, targets.command
-        self._read_frames()
-        # the clip loader's readers: one pool per process, opened in the worker that reads
-        self._clips = WindowClips(self.dataset, self.windows, history, 0, max_open=max_open_videos)
+        self.targets: WindowTargets | None = None
+        self._future_columns = np.asarray(self.offsets["future_poses"]) - 1
+        self._poses: np.ndarray | None = None  # the logs' frames, read only for the fields that need them
+        if any(f in self.fields for f in ("ego_status", "command", "future_poses")):
+            self.targets = window_targets(
+                self.dataset, self.windows, self.ego_features, future, history_poses
+            )
+        if any(f in self.fields for f in ("history_poses", "agents", "bev")):
+            self._read_frames()
+        cameras = dict(zip(self.dataset.logs["log_id"].to_list(), self.dataset.logs["camera"].to_list()))
+        self._videos = {log: self.dataset.video_path(log, cameras[log]) for log in set(self.log_ids)}
+        self._readers = ProcessReaders(max_open_videos)  # one pool per process, opened where it reads
         self._maps: dict[str, dict[str, list]] = {}
+
+    def _check_windows(self, windows: pl.DataFrame) -> None:
+        """Given windows need a window id, log, anchor frame and split, and must lie inside their logs
+        (`first_frame` and `last_frame`, where given, must be the anchor's history and future)."""
+        missing = sorted({"window_id", "log_id", "anchor_frame", "split"} - set(windows.columns))
+        if missing:
+            raise DawnDataError(self.dataset.root, f"the windows given lack the column(s) {missing}")
+        logs = self.dataset.logs
+        num_frames = dict(zip(logs["log_id"].to_list(), logs["num_frames"].to_list()))
+        anchor = windows["anchor_frame"].to_numpy().astype(np.int64)
+        first, last = anchor - self.history + 1, anchor + self.future
+        frames = np.array([num_frames.get(log, 0) for log in windows["log_id"].to_list()], dtype=np.int64)
+        bad = (first < 0) | (last >= frames)
+        for column, want in (("first_frame", first), ("last_frame", last)):
+            if column in windows.columns:
+                bad |= windows[column].to_numpy().astype(np.int64) != want
+        if bad.any():
+            raise DawnDataError(
+                self.dataset.root,
+                f"window {windows['window_id'][int(np.flatnonzero(bad)[0])]} does not span "
+                f"{self.history} history and {self.future} future frames of its log",
+            )
 
     def _frame_offsets(
         self, delta_s: Mapping[str, Sequence[float]], tolerance_s: float
@@ -182,7 +223,8 @@ class WindowDataset(TorchDataset):
 
     @property
     def ego_status_dim(self) -> int:
-        return self.ego_status.shape[1]
+        """Length of the `ego_status` vector: the features, then 3 values per past pose."""
+        return len(self.ego_features) + 3 * self.history_poses
 
     def _poses_at(self, row: int, offsets: list[int]) -> np.ndarray:
         anchor = self._poses[row]
@@ -191,7 +233,7 @@ class WindowDataset(TorchDataset):
 
     def _agents_at(self, row: int) -> tuple[np.ndarray, np.ndarray]:
         ox, oy, oyaw = self._poses[row]
-        boxes = _boxes_in_frame(self._agents[row].as_py(), ox, oy, oyaw, self.agent_radius_m).box
+        _, _, boxes = boxes_in_frame(self._agents[row].as_py(), ox, oy, oyaw, self.agent_radius_m)
         boxes = boxes[np.argsort(np.hypot(boxes[:, 0], boxes[:, 1]), kind="stable")][: self.max_agents]
         out = np.zeros((self.max_agents, boxes.shape[1]), np.float32)
         out[: len(boxes)] = np.nan_to_num(boxes)
@@ -219,7 +261,7 @@ class WindowDataset(TorchDataset):
         size, res, r = self.bev_size, self.bev_resolution_m, self.bev_range_m
         out = np.zeros((len(self.bev_layers), size, size), np.uint8)
         for li, layer in enumerate(self.bev_layers):
-            for geom in _geoms_in_frame(self._map(log_id)[layer], ox, oy, oyaw, min(MAP_CLIP_M, 2 * r)):
+            for geom in geoms_in_frame(self._map(log_id)[layer], ox, oy, oyaw, min(MAP_CLIP_M, 2 * r)):
                 for poly in getattr(geom, "geoms", [geom]):
                     rings = [np.asarray(poly.exterior.coords)] + [
                         np.asarray(h.coords) for h in poly.interiors
@@ -236,18 +278,19 @@ class WindowDataset(TorchDataset):
     def __getitem__(self, i: int) -> dict[str, Any]:
         i = int(i)
         log_id, anchor = self.log_ids[i], int(self.anchors[i])
-        row = self._log_start[log_id] + anchor
+        row = self._log_start[log_id] + anchor if self._poses is not None else -1
         item: dict[str, Any] = {"index": torch.tensor(i), "window_id": self.window_ids[i]}
         if "clip" in self.fields:
             frames = [anchor + k for k in self.offsets["clip"]]
-            item["clip"] = torch.from_numpy(self._clips.pool.get(self._clips.paths[i]).read(frames))
+            item["clip"] = torch.from_numpy(self._readers.read(self._videos[log_id], frames))
         if "ego_status" in self.fields:
-            item["ego_status"] = torch.from_numpy(self.ego_status[i])
+            item["ego_status"] = torch.from_numpy(self.targets.ego_status[i])
         if "command" in self.fields:
-            item["command"] = torch.tensor(int(self.command[i]))
-        for key in ("history_poses", "future_poses"):
-            if key in self.fields:
-                item[key] = torch.from_numpy(self._poses_at(row, self.offsets[key]))
+            item["command"] = torch.tensor(int(self.targets.command[i]))
+        if "history_poses" in self.fields:
+            item["history_poses"] = torch.from_numpy(self._poses_at(row, self.offsets["history_poses"]))
+        if "future_poses" in self.fields:  # targets.trajectory[:, k - 1] is the pose k frames ahead
+            item["future_poses"] = torch.from_numpy(self.targets.trajectory[i, self._future_columns])
         if "agents" in self.fields:
             boxes, mask = self._agents_at(row)
             item["agents"], item["agents_mask"] = torch.from_numpy(boxes), torch.from_numpy(mask)
@@ -288,11 +331,12 @@ class _WorkerInit:
 
 
 class WindowLoader(DataLoader):
-    """A DataLoader over a `WindowDataset` with `collate`, whose worker processes fork safely: the
-    parent collects and freezes its garbage while they fork, and each worker drops the video scaler
-    it inherited (`dawn_model.train.video_data`). Takes every DataLoader argument."""
+    """A DataLoader over a `WindowDataset` (or a dataset built on one) with `collate`, whose worker
+    processes fork safely: the parent collects and freezes its garbage while they fork, and each worker
+    drops the video scaler it inherited (`dawn_data.reader_pool`). Takes every DataLoader argument;
+    DAWN's training loop loads its batches with it."""
 
-    def __init__(self, dataset: WindowDataset, *args: Any, **kwargs: Any) -> None:
+    def __init__(self, dataset: TorchDataset, *args: Any, **kwargs: Any) -> None:
         kwargs.setdefault("collate_fn", collate)
         kwargs["worker_init_fn"] = _WorkerInit(kwargs.get("worker_init_fn"))
         super().__init__(dataset, *args, **kwargs)

@@ -538,8 +538,9 @@ def plan(
 
     from dawn_data.dataset import Dataset
     from dawn_data.errors import DawnDataError
+    from dawn_data.targets import window_targets
+    from dawn_data.windows import find_windows
     from dawn_model.evaluate import EvalWindows, encode_windows, load_dawn
-    from dawn_model.train.windows import find_windows, window_targets
 
     model, _ = load_dawn(checkpoint, _device(device))
     ds = Dataset(data)

@@ -6,7 +6,7 @@ offending key named. Keys that describe the data (clip length, image size, numbe
 live only in ``[data]``: the module tables inherit them, and if a module table repeats one it must agree.
 Where the seed paper states a value, the default is that value (its NAVSIM configuration), so a missing key
 means "as in the paper"; where the paper is silent, the default is this toolkit's choice. The paper
-pipelines tag every key with which of the two it is (``tests/test_model_config.py`` checks the tags).
+pipelines tag every key with which of the two it is (``tests/model/test_config.py`` checks the tags).
 """
 
 from __future__ import annotations
@@ -20,6 +20,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
 
+from dawn_data.ego_status import EGO_STATUS_COLUMNS
 from dawn_data.errors import DawnDataError
 from dawn_model.modules.encoder import EncoderConfig
 
@@ -133,9 +134,7 @@ class DiffusionConfig:
 @dataclass
 class ConditioningConfig:
     # ego-status features in this order, named as the unified frame columns; NaN marks a missing value
-    ego_features: list[str] = field(
-        default_factory=lambda: ["ego_vx", "ego_vy", "ego_ax", "ego_ay", "ego_yaw_rate"]
-    )
+    ego_features: list[str] = field(default_factory=lambda: list(EGO_STATUS_COLUMNS))
     ego_scale: list[float] = field(default_factory=lambda: [10.0, 2.0, 3.0, 3.0, 0.5])  # typical magnitudes
     commands: int = 4  # driving commands: 0 left, 1 straight, 2 right, 3 unknown
     # past ego poses (x, y, yaw in the current frame) before the current one, oldest first, appended to the

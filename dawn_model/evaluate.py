@@ -18,7 +18,9 @@ import torch
 
 from dawn_data.dataset import Dataset
 from dawn_data.errors import DawnDataError
-from dawn_data.windows import GAP_FACTOR, windows_for_log
+from dawn_data.reader_pool import ReaderPool, read_frames
+from dawn_data.targets import window_targets
+from dawn_data.windows import GAP_FACTOR, find_windows, windows_for_log
 from dawn_model.dawn import DAWN
 from dawn_model.eval.baselines import baseline_predictions
 from dawn_model.eval.nuscenes_metrics import evaluate_nuscenes_modes
@@ -27,8 +29,7 @@ from dawn_model.eval.scenes import Scene, load_scenes
 from dawn_model.serialization import read_config
 from dawn_model.train import checkpoint as ckpt
 from dawn_model.train.lineage import Parent
-from dawn_model.train.video_data import ReaderPool, clip_tensor, read_frames
-from dawn_model.train.windows import find_windows, window_targets
+from dawn_model.train.video_data import clip_tensor
 
 PROTOCOL_POSES = {"nuscenes": 6, "navsim": 8}  # 3 s and 4 s at 0.5 s
 EVAL_SPLITS = ("val", "test")

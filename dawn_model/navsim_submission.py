@@ -133,7 +133,7 @@ def write_submission(
 ) -> int:
     """Plan every scene with `agent` (a NAVSIM agent) and pickle the submission to `out` atomically;
     returns the number of predictions."""
-    from dawn_model.train.video_data import ReaderPool, read_frames
+    from dawn_data.reader_pool import ReaderPool, read_frames
 
     dc = navsim_dataclasses()
     anchors = scene_anchors(dataset, splits, tokens)

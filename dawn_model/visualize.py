@@ -70,7 +70,7 @@ def window_panel(data: EvalWindows, plans: Plans, i: int, image: np.ndarray) -> 
 
 def write_window_panels(data: EvalWindows, plans: Plans, out: Path, count: int = 8) -> list[Path]:
     """One PNG per selected window plus a contact sheet of all of them; returns the paths."""
-    from dawn_model.train.video_data import ReaderPool, read_frames
+    from dawn_data.reader_pool import ReaderPool, read_frames
 
     picks = np.unique(np.linspace(0, len(data) - 1, min(count, len(data))).round().astype(int))
     cams = dict(zip(data.dataset.logs["log_id"].to_list(), data.dataset.logs["camera"].to_list()))
@@ -132,7 +132,7 @@ def write_rounds_rrd(
     (distance of each round's top mode to the recorded future at its last pose, metres).
     """
     from dawn_data import rrd
-    from dawn_model.train.video_data import ReaderPool, read_frames
+    from dawn_data.reader_pool import ReaderPool, read_frames
 
     rr = rrd.require_rerun()
     # Batches and noise as plan_windows draws them, so the plan matches the pictures of the same seed.

@@ -25,15 +25,26 @@ import numpy as np
 import polars as pl
 import shapely
 
+from dawn_data.anchor_frame import (
+    BOX_LENGTH,
+    BOX_VX,
+    BOX_VY,
+    BOX_WIDTH,
+    BOX_X,
+    BOX_Y,
+    BOX_YAW,
+    MAP_CLIP_M,
+    MAP_LAYERS,
+    boxes_in_frame,
+    geoms_in_frame,
+)
 from dawn_data.commands import UNKNOWN
 from dawn_data.dataset import Dataset, windows_filename
 from dawn_data.ego_status import anchor_status
 from dawn_data.errors import DawnDataError
-from dawn_data.geometry import box_corners, poses_in_frame, rotate_to_ego, to_ego_frame, wrap_angle
+from dawn_data.geometry import box_corners, poses_in_frame, wrap_angle
 
-MAP_LAYERS = ("drivable_area", "lane", "intersection")
 AGENT_RADIUS_M = 120.0  # boxes farther than this from the anchor at every frame cannot matter in 4-5 s
-MAP_CLIP_M = 150.0  # map polygons are clipped to this square around the anchor
 ROUTE_MIN_STEP_M = 0.5  # route vertices closer than this to the previous one are dropped (standstill)
 
 # nuPlan's AGENT_TYPES (vehicle, pedestrian, bicycle), by the first word of the category name in
@@ -56,9 +67,6 @@ FRAME_COLUMNS = [
     "driving_command",
     "agents",
 ]
-
-# Columns of Boxes.box
-BOX_X, BOX_Y, BOX_YAW, BOX_LENGTH, BOX_WIDTH, BOX_VX, BOX_VY = range(7)
 
 
 def is_agent_category(category: str) -> bool:
@@ -164,54 +172,6 @@ def _float_column(frames: pl.DataFrame, name: str) -> np.ndarray:
     return frames[name].cast(pl.Float64).fill_null(np.nan).to_numpy()
 
 
-def _boxes_in_frame(agents: list | None, ox: float, oy: float, oyaw: float, radius: float) -> Boxes:
-    """One frame's global agent structs -> Boxes in the frame of pose (ox, oy, oyaw), cropped."""
-    if not agents:
-        return Boxes.empty()
-    raw = np.array(
-        [
-            [
-                a["x"],
-                a["y"],
-                a["yaw"],
-                a["length"],
-                a["width"],
-                np.nan if a["vx"] is None else a["vx"],
-                np.nan if a["vy"] is None else a["vy"],
-            ]
-            for a in agents
-        ],
-        dtype=np.float64,
-    )
-    keep = np.hypot(raw[:, 0] - ox, raw[:, 1] - oy) <= radius
-    raw = raw[keep]
-    box = np.empty_like(raw)
-    box[:, BOX_X], box[:, BOX_Y] = to_ego_frame(raw[:, 0], raw[:, 1], ox, oy, oyaw)
-    box[:, BOX_YAW] = wrap_angle(raw[:, 2] - oyaw)
-    box[:, BOX_LENGTH] = raw[:, 3]
-    box[:, BOX_WIDTH] = raw[:, 4]
-    box[:, BOX_VX], box[:, BOX_VY] = rotate_to_ego(raw[:, 5], raw[:, 6], oyaw)
-    idx = np.flatnonzero(keep)
-    return Boxes(
-        np.array([agents[i]["track_id"] for i in idx], dtype=object),
-        np.array([agents[i]["category"] for i in idx], dtype=object),
-        box,
-    )
-
-
-def _geoms_in_frame(geoms: list, ox: float, oy: float, oyaw: float, clip: float) -> list:
-    """Global shapely geometries -> the frame of pose (ox, oy, oyaw), clipped to +-clip metres."""
-    if not geoms:
-        return []
-
-    def to_frame(xy: np.ndarray) -> np.ndarray:  # (N, 2) global -> (N, 2) local
-        return np.stack(to_ego_frame(xy[:, 0], xy[:, 1], ox, oy, oyaw), axis=1)
-
-    local = shapely.transform(np.asarray(geoms, dtype=object), to_frame)
-    clipped = shapely.clip_by_rect(local, -clip, -clip, clip, clip)
-    return [g for g in clipped if not g.is_empty and g.area > 0]
-
-
 def _route(ego: np.ndarray, first: int, anchor: int) -> np.ndarray:
     """Recorded ego poses from `first` to the end of the log in the anchor frame, standstills dropped."""
     ox, oy, oyaw = ego[anchor]
@@ -272,8 +232,10 @@ def scenes_from_log(
                 acceleration=acc,
                 yaw_rate=yaw_rate,
                 command=UNKNOWN if command is None else int(command),
-                agents=[_boxes_in_frame(agents[k], ox, oy, oyaw, agent_radius) for k in range(a, last + 1)],
-                maps={layer: _geoms_in_frame(g, ox, oy, oyaw, MAP_CLIP_M) for layer, g in maps.items()},
+                agents=[
+                    Boxes(*boxes_in_frame(agents[k], ox, oy, oyaw, agent_radius)) for k in range(a, last + 1)
+                ],
+                maps={layer: geoms_in_frame(g, ox, oy, oyaw, MAP_CLIP_M) for layer, g in maps.items()},
                 route=_route(ego, first, a),
                 speeds=window_speed,
             )

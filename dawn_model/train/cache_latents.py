@@ -120,6 +120,8 @@ def build_cache(
         shard_size_for,
         write_shard,
     )
+    from dawn_data.reader_pool import ReaderPool
+    from dawn_data.windows import find_windows
 
     if level not in LEVELS:
         raise DawnDataError(None, f"--level must be one of {', '.join(LEVELS)}, got {level!r}")
@@ -140,8 +142,6 @@ def build_cache(
     from dawn_model.config import to_dict
     from dawn_model.train.distributed import barrier, init_distributed, shutdown
     from dawn_model.train.latents import describe_checkpoint, load_latent_models, shard_latents
-    from dawn_model.train.video_data import ReaderPool
-    from dawn_model.train.windows import find_windows
 
     out = Path(out)
     ds = Dataset(dataset)

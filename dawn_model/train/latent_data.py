@@ -1,4 +1,5 @@
-"""Training samples of stages 2-4: latents (from the cache, or frames to encode online) plus targets."""
+"""Training samples of stages 2-4: a window of ``WindowDataset`` (its conditions, targets and, online, its
+clip) plus, from a latent cache, the arrays the cache holds for that window."""
 
 from __future__ import annotations
 
@@ -10,59 +11,34 @@ from torch import Tensor
 from torch.utils.data import Dataset as TorchDataset
 
 from dawn_data.latent_cache import LatentCache
-from dawn_model.train.video_data import WindowClips
-from dawn_model.train.windows import WindowTargets
+from dawn_data.window_dataset import WindowDataset, collate
 
 
 class CachedWindows(TorchDataset):
-    """Item i -> cached arrays of window i + its targets. Batches are read in one call per shard
-    (``__getitems__``, which the DataLoader prefers over per-item reads)."""
+    """Item i -> window i of ``windows`` + the cached arrays ``names`` of that window. Batches are read in
+    one call per shard (``__getitems__``, which the DataLoader prefers over per-item reads)."""
 
-    def __init__(
-        self, cache: LatentCache, positions: np.ndarray, targets: WindowTargets, names: tuple[str, ...]
-    ) -> None:
-        self.cache, self.positions, self.targets, self.names = cache, np.asarray(positions), targets, names
+    def __init__(self, cache: LatentCache, windows: WindowDataset, names: tuple[str, ...]) -> None:
+        self.cache, self.windows, self.names = cache, windows, names
+        self.positions = cache.positions_of(windows.window_ids)
 
     def __len__(self) -> int:
-        return len(self.positions)
+        return len(self.windows)
 
-    def __getitems__(self, indices: list[int]) -> dict[str, np.ndarray]:
-        idx = np.asarray(indices, dtype=np.int64)
-        rows = self.positions[idx]
-        out = {name: self.cache.read(name, rows) for name in self.names}
-        out.update(self.targets.rows(idx))
-        out["index"] = idx
-        return out
+    def __getitems__(self, indices: list[int]) -> dict[str, Any]:
+        batch = collate([self.windows[int(i)] for i in indices])
+        rows = self.positions[np.asarray(indices, dtype=np.int64)]
+        for name in self.names:
+            batch[name] = torch.from_numpy(np.ascontiguousarray(self.cache.read(name, rows)))
+        return batch
 
-    def __getitem__(self, i: int) -> dict[str, np.ndarray]:
+    def __getitem__(self, i: int) -> dict[str, Any]:
         return {k: v[0] for k, v in self.__getitems__([i]).items()}
 
 
-class OnlineWindows(TorchDataset):
-    """Item i -> frames of window i (to be encoded on the device) + its targets."""
-
-    def __init__(self, clips: WindowClips, targets: WindowTargets) -> None:
-        self.clips, self.targets = clips, targets
-
-    def __len__(self) -> int:
-        return len(self.clips)
-
-    def __getitems__(self, indices: list[int]) -> dict[str, np.ndarray]:
-        idx = np.asarray(indices, dtype=np.int64)
-        out: dict[str, np.ndarray] = {"frames": np.stack([self.clips[int(i)][1] for i in idx])}
-        out.update(self.targets.rows(idx))
-        out["index"] = idx
-        return out
-
-    def __getitem__(self, i: int) -> dict[str, np.ndarray]:
-        return {k: v[0] for k, v in self.__getitems__([i]).items()}
-
-
-def collate_arrays(batch: dict[str, np.ndarray] | list[dict[str, np.ndarray]]) -> dict[str, Tensor]:
-    """A batch from ``__getitems__`` (or a list of items) -> tensors (uint8 frames stay uint8)."""
-    if isinstance(batch, list):
-        batch = {k: np.stack([item[k] for item in batch]) for k in batch[0]}
-    return {k: torch.from_numpy(np.ascontiguousarray(v)) for k, v in batch.items()}
+def collate_windows(batch: dict[str, Any] | list[dict[str, Any]]) -> dict[str, Any]:
+    """A batch that ``__getitems__`` made already, or a list of items -> the batch."""
+    return batch if isinstance(batch, dict) else collate(batch)
 
 
 def to_device(batch: dict[str, Tensor], device: torch.device, keys: tuple[str, ...]) -> dict[str, Any]:

@@ -1,6 +1,10 @@
 """What stages 2, 3 and 4 share: latents from a cache (or computed online), the parent checkpoint, the
 training windows with their targets. Each stage adds its objective (the module the optimiser sees).
 
+The windows, their conditions (ego status, command), targets (future poses) and, online, their clips are
+read through ``dawn_data.window_dataset.WindowDataset``: a planner trained on that dataset sees the very
+inputs DAWN trains on.
+
 The parent is the checkpoint the latents were made with (the cache manifest names it and its sha256 is
 checked), or ``--init``. Online mode (``--data`` without ``--cache``) encodes the windows' frames on the
 device with the parent's frozen encoder / resampler and EMA teachers: the same computation the cache
@@ -12,22 +16,27 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import torch
 from torch import Tensor
 
 from dawn_data.dataset import Dataset
 from dawn_data.errors import DawnDataError
 from dawn_data.latent_cache import LatentCache
+from dawn_data.window_dataset import WindowDataset
 from dawn_model.config import ModelConfig, PipelineConfig
 from dawn_model.train.distributed import DistEnv
-from dawn_model.train.latent_data import CachedWindows, OnlineWindows, collate_arrays, to_device
+from dawn_model.train.latent_data import CachedWindows, collate_windows, to_device
 from dawn_model.train.latents import LatentModels
 from dawn_model.train.lineage import Parent, build_model, teacher_from
 from dawn_model.train.loop import Task, autocast_dtype, step_generator
-from dawn_model.train.video_data import WindowClips
-from dawn_model.train.windows import find_windows, select_split, window_targets
 
-TARGET_KEYS = ("ego_status", "command", "trajectory")
+TARGET_FIELDS = ("ego_status", "command", "future_poses")
+
+
+def seconds(first: int, last: int, fps: float) -> list[float]:
+    """Frames ``first..last`` relative to the anchor, in seconds (``WindowDataset``'s offsets)."""
+    return [k / fps for k in range(first, last + 1)]
 
 
 class LatentStageTask(Task):
@@ -76,27 +85,35 @@ class LatentStageTask(Task):
         self.parent.load_into(self.model, self.inherits)
         self.teacher_tensors = dict(self.parent.teacher)
 
-        history, future = pipeline.data.history, pipeline.data.future
+        data_cfg, cond = pipeline.data, pipeline.model.conditioning
+        history, future = data_cfg.history, data_cfg.future
         if self.cache is not None:
-            index = self.cache.index
-            windows = select_split(index, split)
-            positions = self.cache.positions_of(windows["window_id"].to_list())
             self.check_shapes()
-        else:
-            windows, _ = find_windows(ds, history, future, stride)
-            windows = select_split(windows, split)
-        self.windows = windows
-        cond = pipeline.model.conditioning
-        self.targets = window_targets(ds, windows, cond.ego_features, pipeline.data.poses, cond.history_poses)
+        fields, delta_s = list(TARGET_FIELDS), {"future_poses": seconds(1, data_cfg.poses, ds.fps)}
+        if self.cache is None:  # online: the context clip, and the future frames the teachers encode
+            fields.append("clip")
+            delta_s["clip"] = seconds(1 - history, future if "z_target" in self.arrays else 0, ds.fps)
+        self.windows_data = WindowDataset(
+            ds.root,
+            history,
+            future,
+            stride=stride,
+            split=split,
+            fields=fields,
+            delta_s=delta_s,
+            ego_features=cond.ego_features,
+            history_poses=cond.history_poses,
+            windows=self.cache.index if self.cache is not None else None,
+        )
+        self.windows = self.windows_data.windows
         self.dataset_root = ds.root
         if self.cache is not None:
-            self.dataset = CachedWindows(self.cache, positions, self.targets, self.arrays)
+            self.dataset = CachedWindows(self.cache, self.windows_data, self.arrays)
             self.latents: LatentModels | None = None
         else:
-            clips = WindowClips(ds, windows, history, future if "z_target" in self.arrays else 0)
-            self.dataset = OnlineWindows(clips, self.targets)
+            self.dataset = self.windows_data
             self.latents = self.online_models(precision or cfg.precision)
-        self.collate = collate_arrays
+        self.collate = collate_windows
         self.num_workers = num_workers
 
     # hooks of the concrete stages ------------------------------------------------------------------------
@@ -173,12 +190,13 @@ class LatentStageTask(Task):
             for m in frozen:
                 if m is not None:
                     m.eval()
-            latents = self.latents.window_latents(self.level, batch["frames"], self.pipeline.data.history)
+            latents = self.latents.window_latents(self.level, batch["clip"], self.pipeline.data.history)
             for m, mode in zip([m for m in frozen if m is not None], modes):
                 m.train(mode)
         else:
             latents = to_device(batch, env.device, self.arrays)
-        targets = to_device(batch, env.device, TARGET_KEYS)
+        targets = to_device(batch, env.device, TARGET_FIELDS)
+        targets["trajectory"] = targets.pop("future_poses")  # the objectives' name for the planning target
         return self.forward_inputs(targets, latents, step_generator(seed, step, env.rank))
 
     def fit_normalizer(self) -> None:
@@ -186,7 +204,8 @@ class LatentStageTask(Task):
 
         A corpus without enough future poses (fewer than two per horizon step) keeps the configured
         statistics of [model.trajectory]."""
-        traj = torch.from_numpy(self.targets.trajectory)
+        poses = self.pipeline.data.poses  # the `future_poses` a batch holds
+        traj = torch.from_numpy(np.ascontiguousarray(self.windows_data.targets.trajectory[:, :poses]))
         valid = torch.isfinite(traj).all(-1).sum(0)  # (H,) windows with each pose
         if int(valid.min()) >= 2:
             self.model.fit_trajectories(traj)

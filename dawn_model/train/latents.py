@@ -21,13 +21,14 @@ from torch import Tensor, nn
 
 from dawn_data.dataset import Dataset
 from dawn_data.errors import DawnDataError
+from dawn_data.reader_pool import ReaderPool, read_frames
 from dawn_model.config import ModelConfig
 from dawn_model.dawn import DAWN, encode_clip
 from dawn_model.serialization import read_config
 from dawn_model.train import checkpoint as ckpt
 from dawn_model.train.lineage import Parent, teacher_from
 from dawn_model.train.loop import autocast_dtype
-from dawn_model.train.video_data import ReaderPool, clip_tensor, read_frames
+from dawn_model.train.video_data import clip_tensor
 
 LEVEL_ARRAYS = {"encoder": ("dense",), "resampler": ("z", "z_target")}
 

@@ -29,10 +29,10 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 from torch.nn.parallel import DistributedDataParallel
-from torch.utils.data import DataLoader
 from torch.utils.data import Dataset as TorchDataset
 
 from dawn_data.errors import DawnDataError
+from dawn_data.window_dataset import WindowLoader
 from dawn_model.config import PipelineConfig, StageConfig, to_dict
 from dawn_model.serialization import load_weights
 from dawn_model.train import checkpoint as ckpt
@@ -46,7 +46,6 @@ from dawn_model.train.distributed import (
 )
 from dawn_model.train.logging import MetricsLogger
 from dawn_model.train.schedule import Schedule, make_optimizer, set_lr
-from dawn_model.train.video_data import fork_safe_iter, fork_safe_worker_init
 
 RUN_FILE = "run.json"
 
@@ -254,14 +253,13 @@ def _run_training(
     else:
         wrapped = module
     sampler = ShardedBatchSampler(n, stage_cfg.batch_size, stage_cfg.seed, env, stop, start_step=start)
-    loader = DataLoader(
+    loader = WindowLoader(  # forks its workers safely (no decoder state crosses the fork)
         task.dataset,
         batch_sampler=sampler,
         collate_fn=task.collate,
         num_workers=task.num_workers,
         pin_memory=env.device.type == "cuda",
         prefetch_factor=4 if task.num_workers else None,
-        worker_init_fn=fork_safe_worker_init,
     )
     amp = autocast_dtype(stage_cfg.precision, env.device)
     params = [p for p in module.parameters() if p.requires_grad]
@@ -278,7 +276,7 @@ def _run_training(
     rates: list[float] = []
     step = start
     try:
-        for step, batch in zip(range(start, stop), fork_safe_iter(loader)):
+        for step, batch in zip(range(start, stop), loader):
             if step == start:
                 logger.restart_clock()  # the first batch includes worker start-up
             lr = schedule.lr(step)

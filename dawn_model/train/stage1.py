@@ -1,10 +1,10 @@
 """Stage 1: V-JEPA 2 video pretraining of the student encoder on the unified videos.
 
-Per step: the context clips of a batch of windows are read from MP4; two multi-block mask generators
-split each clip's token grid into context and target; the student encodes only the context tokens, the
-mask-token predictor fills in the targets, and the loss is the L1 distance to the EMA teacher's
-layer-normed features of the full clip at the target positions, averaged over the generators. The teacher
-follows the student by EMA after every step.
+Per step: the context clips of a batch of windows are read from MP4 (``WindowDataset``'s ``clip`` field:
+the window's frames up to its anchor); two multi-block mask generators split each clip's token grid into
+context and target; the student encodes only the context tokens, the mask-token predictor fills in the
+targets, and the loss is the L1 distance to the EMA teacher's layer-normed features of the full clip at the
+target positions, averaged over the generators. The teacher follows the student by EMA after every step.
 
 Masks are drawn for the global batch from (seed, step) and each rank takes its rows, so a DDP run sees
 the masks a single process with the same global batch would.
@@ -25,6 +25,7 @@ from torch import Tensor, nn
 
 from dawn_data.dataset import Dataset
 from dawn_data.errors import DawnDataError
+from dawn_data.window_dataset import WindowDataset, collate
 from dawn_model.config import ModelConfig, PipelineConfig
 from dawn_model.ema import ema_update
 from dawn_model.modules.encoder import VJEPA2Encoder
@@ -34,8 +35,7 @@ from dawn_model.train.lineage import Parent, build_model, freeze_all_but, prefix
 from dawn_model.train.loop import Task
 from dawn_model.train.masks import VJEPA2_MASKS, BlockMaskSpec, multiblock_masks, step_rng
 from dawn_model.train.pretrained import read_pretrained
-from dawn_model.train.video_data import WindowClips, clip_tensor, collate_clips
-from dawn_model.train.windows import find_windows, select_split
+from dawn_model.train.video_data import clip_tensor
 from dawn_model.weights import load_encoder_weights
 
 MASK_STREAM = 1
@@ -101,11 +101,11 @@ class Stage1Task(Task):
             )
         cfg = pipeline.stage1
         self.dataset_root = Path(data)
-        dataset = Dataset(data)
-        windows, stride = find_windows(dataset, pipeline.data.history, pipeline.data.future, stride)
-        windows = select_split(windows, split)
-        self.windows = windows
-        self.stride = stride
+        self.dataset = WindowDataset(
+            data, pipeline.data.history, pipeline.data.future, stride=stride, split=split, fields=["clip"]
+        )
+        self.windows = self.dataset.windows
+        self.stride = self.dataset.stride
         self.model = build_model(pipeline, cfg.seed)
         self.parent = Parent(init)
         self.parent.load_into(self.model)
@@ -126,8 +126,7 @@ class Stage1Task(Task):
         self.mask_specs = mask_specs
         freeze_all_but(self.model, [enc])
         self.train_module = JepaObjective(enc, self.predictor)
-        self.dataset = WindowClips(dataset, windows, pipeline.data.history)
-        self.collate = collate_clips
+        self.collate = collate
         self.num_workers = num_workers
         self.find_unused_parameters = False
 
@@ -137,8 +136,7 @@ class Stage1Task(Task):
         self.predictor.to(device)
 
     def inputs(self, batch: Any, step: int, env: DistEnv, seed: int) -> dict[str, Any]:
-        _, clips = batch
-        video = clip_tensor(clips, env.device)  # (B, 3, T, H, W)
+        video = clip_tensor(batch["clip"], env.device)  # (B, 3, T, H, W)
         grid = self.model.encoder.grid_of(video.shape)
         b = video.shape[0]
         rng = step_rng(seed, step, MASK_STREAM)

@@ -1,1 +1,0 @@
-"""Stand-in package (tests only): see tests/navsim_standin/README.md."""
