@@ -200,6 +200,8 @@ def checkpoint_sha256(directory: str | Path) -> str:
     """Identity of a checkpoint's weights: sha256 over model.safetensors then teacher.safetensors.
 
     Caches and later stages record it, so that latents are never mixed with weights they did not come from.
+    Each file's JSON header is hashed in canonical form (sorted keys): safetensors writes its metadata map in
+    an arbitrary order, so two saves of the same weights can differ in their header bytes alone.
     """
     directory = Path(directory)
     h = hashlib.sha256()
@@ -209,6 +211,12 @@ def checkpoint_sha256(directory: str | Path) -> str:
             continue
         h.update(name.encode())
         with path.open("rb") as f:
+            size = f.read(8)
+            try:
+                header = json.loads(f.read(int.from_bytes(size, "little")))
+            except (ValueError, UnicodeDecodeError):
+                raise DawnDataError(path, "not a readable safetensors file (bad header)") from None
+            h.update(json.dumps(header, sort_keys=True).encode())
             for chunk in iter(lambda: f.read(1 << 20), b""):
                 h.update(chunk)
     return h.hexdigest()

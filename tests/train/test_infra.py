@@ -277,3 +277,26 @@ def test_tensorboard_scalars_are_written_when_tensorboard_is_installed(tmp_path,
     assert written[0] == ("dir", str(tmp_path / "tensorboard"))
     assert ("train/loss", 0.5, 0) in written and ("train/lr", 1e-4, 0) in written
     assert written[-1] == ("closed",)
+
+
+def test_checkpoint_identity_does_not_depend_on_the_header_order(tmp_path):
+    """safetensors writes its metadata map in an arbitrary order: the identity hashes the header parsed,
+    so saves of the same weights agree while a changed tensor or metadata value does not."""
+    from safetensors.torch import save_file
+
+    tensors = {"w": torch.arange(6.0).reshape(2, 3), "b": torch.ones(3)}
+    metadata = {f"key{i}": str(i) for i in range(8)}
+    headers, shas = set(), set()
+    for i in range(12):
+        d = tmp_path / f"c{i}"
+        d.mkdir()
+        save_file(tensors, str(d / ckpt.MODEL_FILE), metadata=metadata)
+        raw = (d / ckpt.MODEL_FILE).read_bytes()
+        headers.add(raw[8 : 8 + int.from_bytes(raw[:8], "little")])
+        shas.add(ckpt.checkpoint_sha256(d))
+    assert len(headers) > 1  # the writer really does vary the bytes
+    assert len(shas) == 1
+    other = tmp_path / "other"
+    other.mkdir()
+    save_file(tensors, str(other / ckpt.MODEL_FILE), metadata={**metadata, "key0": "changed"})
+    assert ckpt.checkpoint_sha256(other) not in shas
