@@ -22,6 +22,7 @@ import numpy as np
 import shapely
 
 from dawn_data.records import Camera
+from dawn_data.synth.scenarios import CROSSING_WIDTH, LAMP_SIZE, SIGNAL_HEAD, SIGNAL_HEAD_BOTTOM
 from dawn_data.synth.world import SynthLog, Track
 
 NEAR = 0.3  # near clipping plane, m
@@ -42,6 +43,13 @@ MARKING = (232, 232, 226)
 GLASS = np.array([38.0, 48.0, 60.0])
 TAIL_OFF, TAIL_ON = np.array([110.0, 16.0, 18.0]), np.array([255.0, 46.0, 40.0])
 HEADLIGHT = np.array([236.0, 232.0, 206.0])
+INDICATOR_OFF, INDICATOR_ON = np.array([120.0, 76.0, 20.0]), np.array([255.0, 168.0, 20.0])
+SKIN, TROUSERS = np.array([214.0, 170.0, 140.0]), np.array([40.0, 44.0, 70.0])
+SIGNAL_LAMPS = {  # lamp -> (off, on) colours; red on top
+    "red": (np.array([70.0, 18.0, 16.0]), np.array([255.0, 40.0, 30.0])),
+    "amber": (np.array([72.0, 52.0, 12.0]), np.array([255.0, 176.0, 0.0])),
+    "green": (np.array([14.0, 60.0, 28.0]), np.array([40.0, 235.0, 90.0])),
+}
 FOG_START, FOG_DISTANCE = 12.0, 300.0  # haze starts 12 m away, covers 1 - 1/e of a colour 300 m on
 SUN = np.array([0.35, -0.25, 0.9]) / np.linalg.norm([0.35, -0.25, 0.9])  # global frame, towards the sun
 
@@ -286,11 +294,20 @@ class _VehicleModel:
     """A vehicle's quads in its own frame (x forward, y left, z up, origin on the ground at the box
     centre), built once per vehicle: the body parts plus decals (windows, lights) on their faces."""
 
-    def __init__(self, category: str, length: float, width: float, height: float, color: tuple) -> None:
+    def __init__(
+        self,
+        category: str,
+        length: float,
+        width: float,
+        height: float,
+        color: tuple,
+        indicators: bool = False,
+    ) -> None:
         lx, wy = length / 2, width / 2
         body = np.asarray(color, dtype=np.float64)
         dark = np.array([26.0, 26.0, 28.0])
-        quads, normals, colors, lit = [], [], [], []  # lit: 0 body, 1 lamp, 2 tail lamp, 3 brake-only lamp
+        # lit: 0 body, 1 lamp, 2 tail lamp, 3 brake-only lamp, 4 left indicator, 5 right indicator
+        quads, normals, colors, lit = [], [], [], []
         pieces: list[list[int]] = []  # indices of each solid piece's faces, in drawing order
 
         def add(quad: np.ndarray, nrm, col: np.ndarray, kind: int = 0) -> int:
@@ -314,9 +331,16 @@ class _VehicleModel:
                 add(quad, sign * _FRONT, HEADLIGHT if kind == 1 else TAIL_OFF, kind)
 
         clearance = min(0.3, 0.18 * height)
-        under = box(_box(-lx + 0.35, lx - 0.35, -wy + 0.08, wy - 0.08, 0.0, clearance), dark)  # wheels
+        human = category.startswith("human")
+        if human:  # legs
+            under = box(_box(-0.35 * lx, 0.35 * lx, -0.7 * wy, 0.7 * wy, 0.0, 0.48 * height), TROUSERS)
+        else:  # wheels
+            under = box(_box(-lx + 0.35, lx - 0.35, -wy + 0.08, wy - 0.08, 0.0, clearance), dark)
         self.split_x = np.inf  # trucks: the camera ahead of this x sees the cab in front of the cargo box
-        if category == "vehicle.car":
+        if human:  # torso and head
+            pieces.append(box(_box(-0.5 * lx, 0.5 * lx, -wy, wy, 0.48 * height, 0.84 * height), body))
+            pieces.append(box(_box(-0.4 * lx, 0.4 * lx, -0.35 * wy, 0.35 * wy, 0.86 * height, height), SKIN))
+        elif category == "vehicle.car":
             belt = 0.58 * height
             pieces.append(box(_box(-lx, lx, -wy, wy, clearance, belt), body))
             cx0, cx1, cy = -0.32 * length, 0.2 * length, 0.43 * width
@@ -350,6 +374,11 @@ class _VehicleModel:
             add(_panel_x(lx + 0.01, -wy + 0.1, wy - 0.1, 0.35 * height, z1), _FRONT, GLASS)
             lights(-lx, clearance + 0.3, clearance + 0.6, 2, size=0.3)
             lights(lx, clearance + 0.3, clearance + 0.5, 1)
+        if indicators:  # amber corner lamps beside the tail and head lamps, front and rear
+            z0 = (0.58 * height if category == "vehicle.car" else clearance + 0.3) - 0.2
+            for x, nrm in ((-lx - 0.015, _REAR), (lx + 0.015, _FRONT)):
+                for side, kind in ((1.0, 4), (-1.0, 5)):
+                    add(_panel_x(x, side * wy, side * (wy - 0.16), z0, z0 + 0.14), nrm, INDICATOR_OFF, kind)
         decals = list(range(max(max(p) for p in pieces) + 1, len(quads)))
         solid = [under, *pieces]
         self.order_ahead = np.array([i for p in solid for i in p] + decals)  # camera ahead of split_x
@@ -363,12 +392,17 @@ class _VehicleModel:
 
 
 @lru_cache(maxsize=4096)
-def _vehicle_model(category: str, length: float, width: float, height: float, color: tuple) -> _VehicleModel:
-    return _VehicleModel(category, length, width, height, color)
+def _vehicle_model(
+    category: str, length: float, width: float, height: float, color: tuple, indicators: bool = False
+) -> _VehicleModel:
+    return _VehicleModel(category, length, width, height, color, indicators)
 
 
-def _draw_vehicle(img: np.ndarray, view: _View, tr: Track, state: np.ndarray, braking: bool) -> None:
-    model = _vehicle_model(tr.category, tr.length, tr.width, tr.height, tuple(tr.color))
+def _draw_vehicle(
+    img: np.ndarray, view: _View, tr: Track, state: np.ndarray, braking: bool, blink: bool = False
+) -> None:
+    indicators = tr.indicator is not None
+    model = _vehicle_model(tr.category, tr.length, tr.width, tr.height, tuple(tr.color), indicators)
     x, y, yaw = float(state[0]), float(state[1]), float(state[2])
     c, s = math.cos(yaw), math.sin(yaw)
     rot = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
@@ -389,6 +423,8 @@ def _draw_vehicle(img: np.ndarray, view: _View, tr: Track, state: np.ndarray, br
     colors = model.colors.copy()
     if braking:
         colors[model.lit == 2] = TAIL_ON
+    if blink:  # hazard: all four indicators; "left": the left ones
+        colors[(model.lit == 4) | ((model.lit == 5) & (tr.indicator == "hazard"))] = INDICATOR_ON
     shade[model.lit > 0] = 1.0
     colors = colors * shade[:, None] * (1 - haze) + HAZE * haze
     colors = colors.astype(np.int32).tolist()
@@ -466,6 +502,104 @@ class _Trees:
 # ---------------------------------------------------------------------------------------------
 
 
+# Scenario furniture: stop lines, zebra crossings, signal gantries
+
+
+def _ground_quad(road, s0: float, s1: float, d0: float, d1: float) -> np.ndarray:
+    """(4, 3) a patch of ground between arc lengths s0..s1 and offsets d0..d1."""
+    pts = np.stack([road.point(s0, d0), road.point(s1, d0), road.point(s1, d1), road.point(s0, d1)])
+    return np.concatenate([pts, np.zeros((4, 1))], -1)
+
+
+def _draw_marks(img: np.ndarray, view: _View, log: SynthLog, s_cam: float) -> None:
+    """Stop lines across the ego lane and zebra stripes across both lanes, on the road surface."""
+    road, lw = log.road, log.road.lane_width
+    quads = []
+    for sig in log.signals:
+        if abs(sig.s_line - s_cam) < MARKING_RANGE:
+            quads.append(_ground_quad(road, sig.s_line - 0.45, sig.s_line, -lw + 0.1, -0.1))
+    for cr in log.crossings:
+        if abs(cr.s - s_cam) < MARKING_RANGE:
+            for d in np.arange(-lw + 0.25, lw - 0.25, 1.0):
+                quads.append(
+                    _ground_quad(road, cr.s - CROSSING_WIDTH / 2, cr.s + CROSSING_WIDTH / 2, d, d + 0.5)
+                )
+    for q in quads:
+        poly = view.polygon(view.to_cam(q))
+        if poly is not None and len(poly) >= 3:
+            cv2.fillPoly(img, [poly], MARKING, cv2.LINE_AA, SHIFT)
+
+
+def _global_box(
+    road, s: float, d: float, ds: float, dd: float, z0: float, z1: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """(8, 3) corners (in _box's order) of a box aligned with the road at (s, d), extents ds x dd,
+    and its (3, 3) rotation (box frame -> global)."""
+    h = float(road.heading_at(s))
+    c, sn = math.cos(h), math.sin(h)
+    local = _box(-ds / 2, ds / 2, -dd / 2, dd / 2, z0, z1)
+    centre = road.point(s, d)
+    xy = local[:, :2] @ np.array([[c, sn], [-sn, c]]) + centre
+    return np.concatenate([xy, local[:, 2:]], -1), np.array([[c, -sn, 0.0], [sn, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+def _draw_signal(img: np.ndarray, view: _View, log: SynthLog, sig, i: int) -> None:
+    """A gantry on the right shoulder with a three-lamp head over the ego lane, facing the ego."""
+    road = log.road
+    lw, sw = road.lane_width, road.shoulder_width
+    width, height, depth = SIGNAL_HEAD
+    s_head = sig.s_line + 1.5
+    top = SIGNAL_HEAD_BOTTOM + height
+    d_pole = -(lw + sw - 0.4)
+    dist = float(np.linalg.norm(road.point(s_head, -lw / 2) - view.pos[:2]))
+    parts = [
+        (_global_box(road, s_head, d_pole, 0.3, 0.3, 0.0, top), np.array([90.0, 92.0, 96.0])),
+        (
+            _global_box(road, s_head, (d_pole - lw / 2) / 2, 0.25, abs(d_pole + lw / 2), top - 0.3, top),
+            np.array([90.0, 92.0, 96.0]),
+        ),
+        (
+            _global_box(road, s_head, -lw / 2, depth, width, SIGNAL_HEAD_BOTTOM, top),
+            np.array([28.0, 28.0, 30.0]),
+        ),
+    ]
+    for (corners, rot), color in parts:
+        for ids, nrm in _FACES:
+            face = corners[list(ids)]
+            if float(np.dot(view.pos - face.mean(0), rot @ np.asarray(nrm))) <= 0:  # faces away
+                continue
+            poly = view.polygon(view.to_cam(face))
+            if poly is not None and len(poly) >= 3:
+                shade = 1.0 if nrm[2] != 0 else 0.75 + 0.25 * abs(nrm[0])
+                cv2.fillPoly(img, [poly], _fog(color * shade, dist), cv2.LINE_AA, SHIFT)
+    s_face = s_head - depth / 2 - 0.02
+    s_cam_here, _ = road.project(view.pos[:2])
+    if s_cam_here >= s_face:  # seen from behind: the lamps face the other way
+        return
+    state = sig.states[i] if len(sig.states) > i else None
+    for k, lamp in enumerate(("red", "amber", "green")):
+        zc = top - (k + 0.5) * height / 3
+        off, on = SIGNAL_LAMPS[lamp]
+        h = float(road.heading_at(s_face))
+        n = np.array([-math.sin(h), math.cos(h)])
+        c = road.point(s_face, -lw / 2)
+        half = LAMP_SIZE / 2
+        quad = np.array(
+            [
+                [*(c - half * n), zc - half],
+                [*(c + half * n), zc - half],
+                [*(c + half * n), zc + half],
+                [*(c - half * n), zc + half],
+            ]
+        )
+        poly = view.polygon(view.to_cam(quad))
+        if poly is not None and len(poly) >= 3:
+            lit = state == lamp
+            color = on if lit else off
+            # a lit lamp glows through the haze: it is what must be read from far away
+            cv2.fillPoly(img, [poly], _fog(color, dist * (0.3 if lit else 1.0)), cv2.LINE_AA, SHIFT)
+
+
 def render(log: SynthLog, i: int, camera: Camera, yaw_offset: float = 0.0) -> np.ndarray:
     """(H, W, 3) uint8 RGB image of step `i` seen by `camera` (mounted on the ego via sensor2ego).
 
@@ -478,6 +612,8 @@ def render(log: SynthLog, i: int, camera: Camera, yaw_offset: float = 0.0) -> np
     road = log.road
     s_cam, _ = road.project(view.pos[:2])
     _draw_road(img, view, road, s_cam)
+    if log.signals or log.crossings:
+        _draw_marks(img, view, log, s_cam)
     _apply_fog(img, camera)
 
     # objects in painter's order: far to near
@@ -499,6 +635,10 @@ def render(log: SynthLog, i: int, camera: Camera, yaw_offset: float = 0.0) -> np
             ):
                 continue
         objects.append((float(np.linalg.norm(pc)), 0, j))
+    for j, sig in enumerate(log.signals):
+        pc = view.to_cam(np.array([*road.point(sig.s_line + 1.5, -road.lane_width / 2), SIGNAL_HEAD_BOTTOM]))
+        if pc[2] > -5.0 and float(np.linalg.norm(pc)) < OBJECT_RANGE:
+            objects.append((float(np.linalg.norm(pc)), 2, j))
     trees = _Trees(view, _scenery(road))
     objects.extend((float(d), 1, j) for j, d in enumerate(trees.dist))
     objects.sort(key=lambda o: -o[0])
@@ -506,7 +646,10 @@ def render(log: SynthLog, i: int, camera: Camera, yaw_offset: float = 0.0) -> np
         if kind == 0:
             tr = log.tracks[j]
             braking = bool(tr.brake[i]) if tr.brake is not None else False
-            _draw_vehicle(img, view, tr, tr.states[i], braking)
+            blink = bool(tr.blinker[i]) if tr.blinker is not None else False
+            _draw_vehicle(img, view, tr, tr.states[i], braking, blink)
+        elif kind == 2:
+            _draw_signal(img, view, log, log.signals[j], i)
         else:
             trees.draw(img, j)
     return img

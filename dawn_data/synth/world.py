@@ -20,6 +20,7 @@ from __future__ import annotations
 import hashlib
 import itertools
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -28,6 +29,7 @@ import shapely
 from dawn_data.geometry import causal_derivative, rotate_to_ego
 from dawn_data.geometry import wrap_angle as _wrap
 from dawn_data.records import Agent
+from dawn_data.synth.scenarios import offset_at, parse_scenarios, plan_scenarios
 
 EGO_LENGTH, EGO_WIDTH, EGO_HEIGHT = 4.084, 1.85, 1.56  # ego box; the ego pose is the box centre on the ground
 EGO_FIELDS = ("x", "y", "z", "yaw", "vx", "vy", "ax", "ay", "yaw_rate")
@@ -257,13 +259,15 @@ class Track:
 
     track_id: str  # stable unique hex id within the log
     category: str  # nuScenes category name
-    role: str  # "lead" | "oncoming" | "parked"
+    role: str  # "lead" | "oncoming" | "parked", and with scenarios "pedestrian" | "stopped" | "cutin"
     length: float
     width: float
     height: float
     states: np.ndarray  # (N, 5) x, y, yaw, vx, vy (global); NaN rows where absent
     brake: np.ndarray | None = None  # (N,) bool: brake lights on (decelerating, or held at a stop)
     color: tuple[int, int, int] = (160, 160, 160)  # body paint, RGB
+    blinker: np.ndarray | None = None  # (N,) bool: its indicator lamps lit (the blink phase included)
+    indicator: str | None = None  # which lamps blink: "hazard" (all four) or "left"
 
     def present(self, i: int) -> bool:
         return bool(np.isfinite(self.states[i, 0]))
@@ -283,6 +287,10 @@ class SynthLog:
     map_location: str
     index: int = 0
     lead_brake_events: list[tuple[float, float]] = field(default_factory=list)  # (start_s, decel m/s^2)
+    scenario: str | None = None  # the log's scenario family (dawn_data.synth.scenarios), None: plain
+    signals: list = field(default_factory=list)  # scenarios.Signal, states filled per step
+    crossings: list = field(default_factory=list)  # scenarios.Crossing
+    families: np.ndarray | None = None  # (N,) the family in play at every step; None without scenarios
 
     @property
     def n(self) -> int:
@@ -470,6 +478,9 @@ class _EgoDriver:
         self.rng = rng
         self.hint = int(s / road.ds)
         self.s_rear, self.d_rear = road.project((self.xr, self.yr), self.hint)
+        # set by scenarios only: a lateral path through the oncoming lane and a speed cap meanwhile
+        self.offset_path: list[tuple[float, float, float, float]] | None = None
+        self.v_cap = math.inf
 
     def centre(self) -> tuple[float, float, float]:
         return (
@@ -483,17 +494,26 @@ class _EgoDriver:
         """Arc length of the box centre along the road."""
         return self.s_rear + EGO_REAR_AXLE
 
-    def step(self, dt: float, lead: _LeadDriver | None) -> None:
+    def _interaction(self, v: float, gap: float, v_other: float) -> float:
+        """IDM's braking term for an obstacle `gap` m ahead (bumper to bumper) moving at v_other."""
+        dv = v - v_other
+        s_star = self.idm_s0 + max(0.0, v * self.idm_t + v * dv / (2 * math.sqrt(self.idm_a * self.idm_b)))
+        return self.idm_a * (s_star / max(gap, 0.1)) ** 2
+
+    def step(
+        self, dt: float, lead: _LeadDriver | None, obstacles: Sequence[tuple[float, float]] = ()
+    ) -> None:
+        """One step; `obstacles` (gap m, speed m/s) are what scenarios make the ego stop or follow for."""
         road, v = self.road, self.v
         v0 = min(self.cruise, float(np.interp(self.s, self.s_grid, self.envelope)))
-        a_cmd = _idm_free(v, v0, self.idm_a)
+        if self.v_cap < v0:
+            v0 = self.v_cap
+        free = a_cmd = _idm_free(v, v0, self.idm_a)
         if lead is not None:
             gap = lead.s - self.s - (EGO_LENGTH + lead.size[0]) / 2
-            dv = v - lead.v
-            s_star = self.idm_s0 + max(
-                0.0, v * self.idm_t + v * dv / (2 * math.sqrt(self.idm_a * self.idm_b))
-            )
-            a_cmd -= self.idm_a * (s_star / max(gap, 0.1)) ** 2
+            a_cmd -= self._interaction(v, gap, lead.v)
+        for gap, v_other in obstacles:
+            a_cmd = min(a_cmd, free - self._interaction(v, gap, v_other))
         self.a = _jerk_limited(self.a, float(np.clip(a_cmd, -9.0, self.idm_a)), dt)
         if v <= 0.0 and self.a < 0.0:
             self.a = 0.0
@@ -504,9 +524,15 @@ class _EgoDriver:
             -self.wander / self.wander_tau * dt
             + self.wander_sigma * math.sqrt(2 * dt / self.wander_tau) * noise
         )
-        e_d = self.d_rear - (self.d_lane + self.wander)
-        e_h = float(_wrap(np.array(self.yaw - road.heading_at(self.s_rear))))
-        kappa_ff = float(road.curvature_at(self.s_rear + v * tau + EGO_REAR_AXLE))
+        if self.offset_path is None:
+            e_d = self.d_rear - (self.d_lane + self.wander)
+            e_h = float(_wrap(np.array(self.yaw - road.heading_at(self.s_rear))))
+            kappa_ff = float(road.curvature_at(self.s_rear + v * tau + EGO_REAR_AXLE))
+        else:  # follow the offset path: its slope and bend feed forward like the road's
+            d_ref, slope, bend = offset_at(self.offset_path, self.s_rear + v * tau)
+            e_d = self.d_rear - d_ref
+            e_h = float(_wrap(np.array(self.yaw - road.heading_at(self.s_rear) - math.atan(slope))))
+            kappa_ff = float(road.curvature_at(self.s_rear + v * tau + EGO_REAR_AXLE)) + bend
         delta_cmd = math.atan(EGO_WHEELBASE * (kappa_ff - 0.012 * e_d - 0.22 * e_h))
         self.delta += float(np.clip((delta_cmd - self.delta) * dt / tau, -rate * dt, rate * dt))
 
@@ -593,8 +619,19 @@ def _ego_table(pose: np.ndarray, dt: float, sample: np.ndarray) -> np.ndarray:
     return ego
 
 
-def simulate_log(seed: int, index: int, seconds: float = 20.0, hz: float = 10.0) -> SynthLog:
-    """Simulate log `index` of the corpus `seed`: deterministic in (seed, index, seconds, hz)."""
+def simulate_log(
+    seed: int,
+    index: int,
+    seconds: float = 20.0,
+    hz: float = 10.0,
+    scenarios: str | Sequence[str] | None = (),
+) -> SynthLog:
+    """Simulate log `index` of the corpus `seed`: deterministic in (seed, index, seconds, hz, scenarios).
+
+    `scenarios` names the scenario families the corpus has ('light,pedestrian', a sequence, or
+    'all'; see dawn_data.synth.scenarios); with none the log is the plain world's.
+    """
+    families = parse_scenarios(scenarios)
     if seed < 0 or index < 0:
         raise ValueError(f"seed and index must be non-negative, got seed={seed}, index={index}")
     if seconds <= 0 or hz <= 0:
@@ -628,6 +665,24 @@ def simulate_log(seed: int, index: int, seconds: float = 20.0, hz: float = 10.0)
         lead_id = new_id()
     onc, onc_meta, onc_speed = _oncoming_flow(rng, road, seconds)
     s_grid = np.arange(m) * ROAD_DS
+    runner = None
+    plan = plan_scenarios(
+        families,
+        seed,
+        index,
+        ego.s,
+        ego.cruise * seconds,
+        lane_w,
+        shoulder_w,
+        lambda r: _size(r, "vehicle.car"),
+    )
+    if families:
+        from dawn_data.synth.scenario_sim import ScenarioRunner  # it builds on this module
+
+        if plan.family is not None:
+            lead = None  # the scenario is what the ego meets; a lead would drive through it
+        runner = ScenarioRunner(plan, road, n_fine, dt, sub)
+        onc_len = np.array([size[0] for _, size in onc_meta])
 
     ego_fine = np.empty((n_fine, 3))
     lead_fine = np.full(n_fine, np.nan)
@@ -638,7 +693,12 @@ def simulate_log(seed: int, index: int, seconds: float = 20.0, hz: float = 10.0)
         if lead is not None:
             lead_fine[f] = lead.s
             lead.step((f - sub) * dt, dt)
-        ego.step(dt, lead)
+        if runner is None:
+            ego.step(dt, lead)
+        else:
+            ego.step(
+                dt, lead, runner.step(f, (f - sub) * dt, ego, onc, onc_len, np.interp(onc, s_grid, onc_speed))
+            )
         if len(onc):
             onc = onc - np.interp(onc, s_grid, onc_speed) * dt
 
@@ -664,6 +724,16 @@ def simulate_log(seed: int, index: int, seconds: float = 20.0, hz: float = 10.0)
         brake = brake_from(-np.gradient(s_j, dt)) & on_road
         tracks.append(Track(new_id(), cat, "oncoming", *size, states, brake, _paint(rng)))
     tracks.extend(_parked_cars(rng, road, n, new_id))
+    families_at = None
+    if runner is not None:
+        tracks = _clear_sites(
+            tracks,
+            plan,
+            road,
+            runner.tracks(sample, hz, new_id, states_from, brake_from, lambda: _paint(rng)),
+        )
+        runner.signal_states(hz, n)
+        families_at = runner.families(sample)
 
     t_us = EPOCH_US + index * 3_600_000_000 + np.round(np.arange(n) * 1e6 / hz).astype(np.int64)
     return SynthLog(
@@ -677,4 +747,30 @@ def simulate_log(seed: int, index: int, seconds: float = 20.0, hz: float = 10.0)
         map_location=f"synth-town-{seed}",
         index=index,
         lead_brake_events=[(ev["t"], ev["decel"]) for ev in lead.events] if lead is not None else [],
+        scenario=plan.family,
+        signals=plan.signals,
+        crossings=plan.crossings,
+        families=families_at,
     )
+
+
+def _clear_sites(tracks: list[Track], plan, road: Road, actors: list[Track]) -> list[Track]:
+    """The log's tracks with the scenario's actors added, minus parked cars standing at a site and
+    oncoming vehicles that would drive through a pedestrian (neither reacts to the scenario)."""
+    sites = np.array(plan.site_positions())
+    keep = []
+    walkers = [a for a in actors if a.role == "pedestrian"]
+    for tr in tracks:
+        if tr.role == "parked" and len(sites):
+            s, _ = road.project(tr.states[0, :2])
+            if np.min(np.abs(sites - s)) < 15.0 + tr.length:
+                continue
+        if tr.role == "oncoming" and walkers:
+            clash = False
+            for w in walkers:
+                dist = np.hypot(*(tr.states[:, :2] - w.states[:, :2]).T)
+                clash |= bool(np.nanmin(np.where(np.isfinite(dist), dist, np.inf)) < 5.0)
+            if clash:
+                continue
+        keep.append(tr)
+    return keep + actors
