@@ -41,6 +41,12 @@ def synth(
     logs: int = typer.Option(4, "--logs", min=1, help="Number of logs (scenes) to generate."),
     seconds: float = typer.Option(20.0, "--seconds", min=1.0, help="Duration of each log in seconds."),
     seed: int = typer.Option(0, "--seed", help="Random seed; the same seed gives the same files."),
+    scenarios: str = typer.Option(
+        "",
+        "--scenarios",
+        help="Scenario families of the world, comma-separated: light, pedestrian, stopped, cutin (or all); "
+        "none by default.",
+    ),
     writer_option: list[str] = typer.Option(
         [], "--option", "-O", help="Extra KEY=VALUE option of the format's writer, e.g. mcap: flavour=ros2."
     ),
@@ -57,6 +63,11 @@ def synth(
     unknown = sorted(set(extra) - accepted)
     if unknown:
         raise typer.BadParameter(f"{source} writer has no option {unknown}; it accepts {sorted(accepted)}")
+    if scenarios:
+        from dawn_data.synth.scenarios import parse_scenarios
+
+        parse_scenarios(scenarios)  # a misspelt family fails here, before anything is written
+        extra["scenarios"] = scenarios
     writer(out, logs=logs, seconds=seconds, seed=seed, **extra)
     typer.echo(f"wrote {logs} synthetic {source} logs of {seconds:g} s to {out}")
 

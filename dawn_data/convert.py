@@ -133,6 +133,15 @@ def frame_rows(log_id: str, frames: list[FrameRecord], split: str) -> pa.Table:
         "driving_command": [f.driving_command for f in frames],
         "agents": [agents(f) for f in frames],
         "caption": [f.caption for f in frames],
+        "traffic_lights": [
+            None
+            if f.traffic_lights is None
+            else [
+                {"id": x.id, "red": x.red, "stop_x": x.stop_x, "stop_y": x.stop_y} for x in f.traffic_lights
+            ]
+            for f in frames
+        ],
+        "scenario": [f.scenario for f in frames],
         "source_token": [f.source_token for f in frames],
     }
     return pa.table(columns, schema=arrow_schema("frames"))

@@ -34,6 +34,16 @@ class Agent:
 
 
 @dataclass(frozen=True)
+class TrafficLight:
+    """One traffic light's state at a frame's timestamp, and where its stop line is (global frame)."""
+
+    id: str  # the source's id of the light (NAVSIM: the lane connector it controls)
+    red: bool  # NAVSIM's is_red: false is green or amber, which the source does not tell apart
+    stop_x: float | None = None  # start of the controlled lane connector: the stop line, m
+    stop_y: float | None = None
+
+
+@dataclass(frozen=True)
 class Camera:
     """A camera at the *source* resolution; the converter rescales intrinsics when it resizes."""
 
@@ -62,6 +72,8 @@ class FrameRecord:
     driving_command: int | None = None  # 0 left, 1 straight, 2 right, 3 unknown
     agents: list[Agent] | None = None
     caption: str | None = None
+    traffic_lights: list[TrafficLight] | None = None  # None when the source records no light states
+    scenario: str | None = None  # scenario family in play (synthetic corpora), see schemas/frames.json
     source_token: str | None = None  # the source's own id for this frame (sample token, ...)
     image_path: str | None = None  # for error messages
 

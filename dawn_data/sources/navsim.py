@@ -33,7 +33,7 @@ from dawn_data.errors import DawnDataError
 from dawn_data.geometry import quaternion_wxyz_to_matrix, quaternion_wxyz_yaw, wrap_angle
 from dawn_data.jpeg import JpegImage, read_jpeg_size
 from dawn_data.kinematics import causal_ego_dynamics, seconds
-from dawn_data.records import Agent, Camera, FrameRecord, LogRecord, MapLayer
+from dawn_data.records import Agent, Camera, FrameRecord, LogRecord, MapLayer, TrafficLight
 from dawn_data.safe_pickle import load_pickle
 from dawn_data.sources.base import Source
 
@@ -194,6 +194,52 @@ def _gpkg_layers(path: str, mtime_ns: int, size: int) -> dict[str, list[tuple[tu
     return out
 
 
+@lru_cache(maxsize=4)
+def lane_connector_starts(path: str, mtime_ns: int, size: int) -> dict[str, tuple[float, float]]:
+    """Lane connector fid -> the first point of its path (where its stop line is); {} without the layer."""
+    try:
+        con = sqlite3.connect(f"{Path(path).resolve().as_uri()}?mode=ro", uri=True)
+    except sqlite3.Error as exc:
+        raise DawnDataError(path, f"cannot open GeoPackage: {exc}") from exc
+    try:
+        found = con.execute(
+            "SELECT column_name FROM gpkg_geometry_columns WHERE table_name = 'lane_connectors'"
+        ).fetchone()
+        if found is None:
+            return {}
+        out = {}
+        for fid, blob in con.execute(f'SELECT fid, "{found[0]}" FROM lane_connectors'):
+            if blob is None:
+                continue
+            coords = shapely.get_coordinates(shapely.from_wkb(parse_gpkg_geometry(blob)[1]))
+            if len(coords):
+                out[str(fid)] = (float(coords[0, 0]), float(coords[0, 1]))
+        return out
+    except (sqlite3.Error, ValueError, shapely.errors.GEOSException) as exc:
+        raise DawnDataError(path, f"bad lane_connectors layer: {exc}") from exc
+    finally:
+        con.close()
+
+
+def _traffic_lights(
+    f: dict, k: int, stop_lines: dict[str, tuple[float, float]], pkl: Path
+) -> list[TrafficLight] | None:
+    """OpenScene `traffic_lights` [(lane connector id, is_red)] with each connector's stop line."""
+    lights = f.get("traffic_lights")
+    if lights is None:
+        return None
+    out = []
+    for entry in lights:
+        if not isinstance(entry, (tuple, list)) or len(entry) != 2:
+            raise DawnDataError(
+                pkl, f"frame {k} traffic_lights entry {entry!r} is not (lane_connector_id, is_red)"
+            )
+        key = str(entry[0])
+        x, y = stop_lines.get(key, (None, None))
+        out.append(TrafficLight(id=key, red=bool(entry[1]), stop_x=x, stop_y=y))
+    return out
+
+
 def find_map(maps_root: Path, location: str) -> Path | None:
     """`maps_root/LOCATION/VERSION/map.gpkg` of the highest version present, or None."""
     folder = maps_root / location
@@ -340,21 +386,34 @@ class NavsimSource(Source):
         # used where the log records nothing (no ego_dynamic_state), and for the yaw rate
         derived = causal_ego_dynamics(seconds(t_us), trans[:, 0], trans[:, 1], yaw)
 
-        # every path is checked before any file is opened
-        records = [
-            self._frame(
-                f, k, t_us[k], trans[k], quats[k], yaw[k], {n: v[k] for n, v in derived.items()}, blobs, pkl
-            )
-            for k, f in enumerate(frames)
-        ]
-        camera = self._camera(frames[0], blobs, pkl)
-
         maps: list[MapLayer] = []
+        stop_lines: dict[str, tuple[float, float]] = {}
         location = frames[0].get("map_location")
         if self.maps_root is not None and isinstance(location, str):
             gpkg = find_map(self.maps_root, location)
             if gpkg is not None:
                 maps = map_layers(gpkg, trans[:, :2])
+                if any(f.get("traffic_lights") for f in frames):
+                    stat = gpkg.stat()
+                    stop_lines = lane_connector_starts(str(gpkg), stat.st_mtime_ns, stat.st_size)
+
+        # every path is checked before any file is opened
+        records = [
+            self._frame(
+                f,
+                k,
+                t_us[k],
+                trans[k],
+                quats[k],
+                yaw[k],
+                {n: v[k] for n, v in derived.items()},
+                blobs,
+                pkl,
+                stop_lines,
+            )
+            for k, f in enumerate(frames)
+        ]
+        camera = self._camera(frames[0], blobs, pkl)
 
         log_name = str(frames[0].get("log_name", name))
         return LogRecord(
@@ -412,6 +471,7 @@ class NavsimSource(Source):
         derived: dict[str, float],
         blobs: Path,
         pkl: Path,
+        stop_lines: dict[str, tuple[float, float]],
     ) -> FrameRecord:
         image_path = self._image_path(f, blobs, pkl, k)
         dyn = f.get("ego_dynamic_state")
@@ -437,6 +497,8 @@ class NavsimSource(Source):
             ego_yaw_rate=_finite(derived["yaw_rate"]),
             driving_command=command,
             agents=self._agents(f, k, trans, quat, yaw, pkl),
+            traffic_lights=_traffic_lights(f, k, stop_lines, pkl),
+            scenario=str(f["scenario_type"]) if f.get("scenario_type") is not None else None,
             source_token=str(f["token"]) if "token" in f else None,
             image_path=str(image_path),
         )

@@ -395,12 +395,15 @@ def write(
     seconds: float = 20.0,
     seed: int = 0,
     *,
+    scenarios: str = "",
     image_size: tuple[int, int] = IMAGE_SIZE,
 ) -> None:
     """Write `logs` simulated logs of `seconds` each as a CoVLA corpus under `out`.
 
     Built in a temporary sibling folder and renamed into place (replacing any previous `out`), so a
     failure leaves nothing half-written; the same arguments give byte-identical files.
+    `scenarios`: the world's scenario families, e.g. 'light,pedestrian' or 'all' (none by default;
+    dawn_data.synth.scenarios).
     """
     if image_size[0] % 2 or image_size[1] % 2:
         raise ValueError(f"video size must be even for yuv420p, got {image_size[0]}x{image_size[1]}")
@@ -409,4 +412,4 @@ def write(
         for sub in ("videos", "states", "captions"):
             (tmp / sub).mkdir(parents=True)
         for i in range(logs):
-            write_scene(tmp, simulate_log(seed, i, seconds=seconds, hz=FPS), image_size)
+            write_scene(tmp, simulate_log(seed, i, seconds=seconds, hz=FPS, scenarios=scenarios), image_size)

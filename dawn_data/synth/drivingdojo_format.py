@@ -118,24 +118,29 @@ def write(
     seconds: float = 20.0,
     seed: int = 0,
     *,
+    scenarios: str = "",
     image_size: tuple[int, int] = IMAGE_SIZE,
 ) -> None:
     """Write `logs` simulated clips of `seconds` each as a DrivingDojo release under `out`.
 
     The corpus is built in a temporary sibling folder and renamed into place, replacing any
     previous `out`, so a failure leaves nothing half-written behind.
+    `scenarios`: the world's scenario families, e.g. 'light,pedestrian' or 'all' (none by default;
+    dawn_data.synth.scenarios).
     """
     out = Path(out)
     with staged_folder(out) as tmp:
-        _write_corpus(tmp, logs, seconds, seed, image_size)
+        _write_corpus(tmp, logs, seconds, seed, image_size, scenarios)
 
 
-def _write_corpus(root: Path, logs: int, seconds: float, seed: int, image_size: tuple[int, int]) -> None:
+def _write_corpus(
+    root: Path, logs: int, seconds: float, seed: int, image_size: tuple[int, int], scenarios: str = ""
+) -> None:
     camera = render.front_camera(*image_size, hfov_deg=HFOV_DEG)
     extrinsic = vehicle_extrinsic(camera)
     meta: dict[str, dict[str, list[str]]] = {}
     for index in range(logs):
-        sim = simulate_log(seed, index, seconds=seconds, hz=FPS)
+        sim = simulate_log(seed, index, seconds=seconds, hz=FPS, scenarios=scenarios)
         name = clip_name(sim, seconds)
         frames = [f"videos/{name}/{k:06d}.jpg" for k in range(sim.n)]
         actions = [f"action_info/{name}/{k:06d}.txt" for k in range(sim.n - 1)]

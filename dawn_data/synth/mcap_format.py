@@ -766,6 +766,7 @@ def write(
     seconds: float = 20.0,
     seed: int = 0,
     *,
+    scenarios: str = "",
     flavour: str | None = None,
     image_size: tuple[int, int] = IMAGE_SIZE,
     compression: str = "zstd",
@@ -775,12 +776,14 @@ def write(
     `flavour` None cycles through FLAVOURS by log index (json, ros2, protobuf, ros1); one of them
     writes all logs in that flavour. The corpus is built in a temporary sibling folder and renamed into
     place, replacing any previous `out`, so a failure leaves nothing half-written behind.
+    `scenarios`: the world's scenario families, e.g. 'light,pedestrian' or 'all' (none by default;
+    dawn_data.synth.scenarios).
     """
     if flavour is not None and flavour not in FLAVOURS:
         raise ValueError(f"flavour must be one of {FLAVOURS} or None, got {flavour!r}")
     out = Path(out)
     with staged_folder(out) as tmp:
         for index in range(logs):
-            log = simulate_log(seed, index, seconds, hz=SIM_HZ)
+            log = simulate_log(seed, index, seconds, hz=SIM_HZ, scenarios=scenarios)
             kind = flavour or FLAVOURS[index % len(FLAVOURS)]
             write_recording(tmp / f"{log.name}.mcap", log, kind, image_size, compression)

@@ -167,9 +167,21 @@ def annotations(
 
 
 def frame_dicts(
-    log: SynthLog, seed: int, name: str, rig: dict[str, Camera], roadblock_ids: list[str]
+    log: SynthLog,
+    seed: int,
+    name: str,
+    rig: dict[str, Camera],
+    roadblock_ids: list[str],
+    connector_ids: list[int] | None = None,
 ) -> list[dict]:
-    """The 2 Hz OpenScene frame dicts of one log (images are written separately)."""
+    """The 2 Hz OpenScene frame dicts of one log (images are written separately).
+
+    `traffic_lights` lists (lane connector fid, is_red) for each of the log's signals, as OpenScene
+    does (amber reads as not red: the format has no third state); `connector_ids` are the fids of
+    the log's signals in the map. A scenario corpus adds `scenario_type`, the family in play at
+    the frame (dawn_data.synth.scenarios), a key the devkit ignores.
+    """
+    connector_ids = connector_ids or []
     steps = np.arange(0, log.n, FRAME_STRIDE)
     ego = log.ego[steps]  # (F, 9)
     t_us = log.t_us[steps]
@@ -213,7 +225,9 @@ def frame_dicts(
             "ego2global_translation": np.array([x, y, z]),
             "ego2global_rotation": q,
             "ego_dynamic_state": [vx, vy, ax, ay],
-            "traffic_lights": [],
+            "traffic_lights": [
+                (fid, bool(sig.states[i] == "red")) for fid, sig in zip(connector_ids, log.signals)
+            ],
             "driving_command": one_hot,
             "cams": cams,
             "sample_prev": tokens[k - 1] if k > 0 else None,
@@ -225,6 +239,8 @@ def frame_dicts(
                 log.agents_at(int(i)), E2G[:3, 3], E2G[:3, :3], yaw, L2E[:3, :3], seed, name, k
             ),
         }
+        if log.families is not None:
+            info["scenario_type"] = str(log.families[i])
         out.append(info)
     return out
 
@@ -266,6 +282,13 @@ GPKG_LAYERS = {
     "generic_drivable_areas": ("POLYGON", '"creator_id" TEXT(256)'),
     "baseline_paths": ("LINESTRING", '"path_type_fid" INTEGER, "lane_fid" INTEGER'),
 }
+# Layers written only when the corpus has rows for them (scenario corpora): a plain corpus's map
+# stays what it always was. A signalised stop line is a lane connector starting at the line, the
+# way nuPlan controls its traffic lights; frames report `traffic_lights` by the connector's fid.
+OPTIONAL_LAYERS = {
+    "lane_connectors": ("LINESTRING", '"exit_lane_fid" INTEGER, "entry_lane_fid" INTEGER'),
+}
+LANE_CONNECTOR_M = 10.0  # length of the controlled stretch past a stop line
 
 _SRS_ROWS = (
     (
@@ -304,6 +327,7 @@ def road_features(logs: list[SynthLog]) -> dict[str, list[dict]]:
     the generic drivable area covers both lanes and the paved shoulders.
     """
     rows: dict[str, list[dict]] = {name: [] for name in GPKG_LAYERS}
+    connectors: list[dict] = []
     for log in logs:
         lanes = log.road.lanes()
         markings = log.road.lane_markings()
@@ -339,7 +363,30 @@ def road_features(logs: list[SynthLog]) -> dict[str, list[dict]]:
                 "creator_id": log.name,
             }
         )
+        ego_lane = len(rows["lanes_polygons"]) - 1  # the fid of this road's ego lane
+        for sig in log.signals:
+            s = np.linspace(sig.s_line, sig.s_line + LANE_CONNECTOR_M, 11)
+            path = log.road.point(s, -log.road.lane_width / 2)
+            connectors.append(
+                {
+                    "fid": len(connectors) + 1,
+                    "geom": shapely.LineString(path),
+                    "exit_lane_fid": ego_lane,
+                    "entry_lane_fid": ego_lane,
+                }
+            )
+    if connectors:
+        rows["lane_connectors"] = connectors
     return rows
+
+
+def lane_connector_ids(logs: list[SynthLog]) -> list[list[int]]:
+    """Per log (in `road_features` order), the lane connector fid of each of its signals."""
+    out, fid = [], 0
+    for log in logs:
+        out.append(list(range(fid + 1, fid + 1 + len(log.signals))))
+        fid += len(log.signals)
+    return out
 
 
 def ego_roadblock_ids(log_position: int) -> list[str]:
@@ -376,7 +423,8 @@ def write_gpkg(path: Path, rows: dict[str, list[dict]], last_change: str) -> Non
             "CONSTRAINT fk_gc_tn FOREIGN KEY (table_name) REFERENCES gpkg_contents(table_name), "
             "CONSTRAINT fk_gc_srs FOREIGN KEY (srs_id) REFERENCES gpkg_spatial_ref_sys (srs_id))"
         )
-        for layer, (geom_type, columns) in GPKG_LAYERS.items():
+        layers = {**GPKG_LAYERS, **{k: v for k, v in OPTIONAL_LAYERS.items() if rows.get(k)}}
+        for layer, (geom_type, columns) in layers.items():
             features = rows.get(layer, [])
             con.execute(
                 f'CREATE TABLE "{layer}" ("fid" INTEGER PRIMARY KEY AUTOINCREMENT NOT NULL, '
@@ -410,8 +458,10 @@ def write_gpkg(path: Path, rows: dict[str, list[dict]], last_change: str) -> Non
 # The corpus
 
 
-def write(out: Path, logs: int = 4, seconds: float = 20.0, seed: int = 0) -> None:
+def write(out: Path, logs: int = 4, seconds: float = 20.0, seed: int = 0, scenarios: str = "") -> None:
     """Write `logs` synthetic logs of `seconds` each as a NAVSIM / OpenScene corpus at `out`.
+
+    `scenarios`: the world's scenario families, e.g. 'light,pedestrian' or 'all' (none by default).
 
     The corpus is built in a temporary sibling folder and renamed into place, replacing any
     previous corpus there; a failure leaves nothing behind.
@@ -420,11 +470,11 @@ def write(out: Path, logs: int = 4, seconds: float = 20.0, seed: int = 0) -> Non
         raise ValueError(f"logs must be at least 1, got {logs}")
     out = Path(out)
     with staged_folder(out) as tmp:
-        _write_corpus(tmp, logs, seconds, seed)
+        _write_corpus(tmp, logs, seconds, seed, scenarios)
 
 
-def _write_corpus(root: Path, logs: int, seconds: float, seed: int) -> None:
-    sims = [simulate_log(seed, i, seconds, SIM_HZ) for i in range(logs)]
+def _write_corpus(root: Path, logs: int, seconds: float, seed: int, scenarios: str = "") -> None:
+    sims = [simulate_log(seed, i, seconds, SIM_HZ, scenarios) for i in range(logs)]
     rig = camera_rig()
     by_location: dict[str, list[int]] = {}
     for i, log in enumerate(sims):
@@ -433,8 +483,10 @@ def _write_corpus(root: Path, logs: int, seconds: float, seed: int) -> None:
         split = split_of(i, logs)
         frames_count = len(range(0, log.n, FRAME_STRIDE))
         name = log_name(log, seed, frames_count)
-        position = by_location[log.map_location].index(i)
-        frames = frame_dicts(log, seed, name, rig, ego_roadblock_ids(position))
+        members = by_location[log.map_location]
+        position = members.index(i)
+        connectors = lane_connector_ids([sims[j] for j in members])[position]
+        frames = frame_dicts(log, seed, name, rig, ego_roadblock_ids(position), connectors)
         write_images(log, frames, rig, root / "sensor_blobs" / split)
         pkl = root / "navsim_logs" / split / f"{name}.pkl"
         pkl.parent.mkdir(parents=True, exist_ok=True)

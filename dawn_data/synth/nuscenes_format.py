@@ -799,26 +799,31 @@ def write(
     seconds: float = 20.0,
     seed: int = 0,
     *,
+    scenarios: str = "",
     image_size: tuple[int, int] = IMAGE_SIZE,
 ) -> None:
     """Write `logs` simulated logs of `seconds` each as a nuScenes v1.0-mini release under `out`.
 
     The corpus is built in a temporary sibling folder and renamed into place, replacing any
     previous `out`, so a failure leaves nothing half-written behind.
+    `scenarios`: the world's scenario families, e.g. 'light,pedestrian' or 'all' (none by default;
+    dawn_data.synth.scenarios).
     """
     if logs < 1 or seconds <= 0:
         raise ValueError(f"need at least one log of positive length, got logs={logs}, seconds={seconds}")
     out = Path(out)
     with staged_folder(out) as tmp:
-        _write_corpus(tmp, logs, seconds, seed, image_size)
+        _write_corpus(tmp, logs, seconds, seed, image_size, scenarios)
 
 
-def _write_corpus(root: Path, logs: int, seconds: float, seed: int, image_size: tuple[int, int]) -> None:
+def _write_corpus(
+    root: Path, logs: int, seconds: float, seed: int, image_size: tuple[int, int], scenarios: str = ""
+) -> None:
     tables = Tables(seed)
     expansion = MapExpansion(seed)
     names = scene_names(logs)
     camera = render.front_camera(*image_size, name=CAMERA)
-    sims = [simulate_log(seed, i, seconds=seconds) for i in range(logs)]
+    sims = [simulate_log(seed, i, seconds=seconds, scenarios=scenarios) for i in range(logs)]
     location = map_location(sims[0].map_location if sims else None)
     drivable_all: list[Polygon] = []
     for i, (sim, scene) in enumerate(zip(sims, names)):
