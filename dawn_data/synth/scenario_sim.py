@@ -45,7 +45,7 @@ class ScenarioRunner:
         self.cut_trigger = [math.nan] * len(plan.cutins)
         self.cut_s = [np.full(n_fine, c.s) for c in plan.cutins]
         self.cut_d = [np.full(n_fine, c.d_park) for c in plan.cutins]
-        self.cut_state = [{"s": c.s, "v": 0.0, "t_go": math.nan} for c in plan.cutins]
+        self.cut_state = [{"s": c.s, "v": 0.0, "t_go": math.nan, "t_cancel": math.nan} for c in plan.cutins]
         self.ego_s = np.full(n_fine, np.nan)
 
     # -----------------------------------------------------------------------------------------
@@ -83,7 +83,7 @@ class ScenarioRunner:
         for k, car in enumerate(self.plan.stopped):
             obstacles.extend(self._stopped(k, car, ego, front, onc_s, onc_len, onc_v))
         for k in range(len(self.plan.cutins)):
-            gap = self._cut_in(k, f, t, front)
+            gap = self._cut_in(k, f, t, front, ego.v)
             if gap is not None:
                 obstacles.append(gap)
         return obstacles
@@ -136,12 +136,22 @@ class ScenarioRunner:
         far = onc_s - onc_len / 2 - onc_v * need > zone_end + 10.0
         return bool(np.all(behind | far))
 
-    def _cut_in(self, k: int, f: int, t: float, front: float) -> tuple[float, float] | None:
+    def _cut_in(self, k: int, f: int, t: float, front: float, ego_v: float) -> tuple[float, float] | None:
         car, st = self.plan.cutins[k], self.cut_state[k]
         length = car.size[0]
-        if not np.isfinite(self.cut_trigger[k]) and front >= car.s - length / 2 - car.trigger:
+        gap = car.s - length / 2 - front
+        if not np.isfinite(self.cut_trigger[k]) and gap <= car.trigger:
             self.cut_trigger[k] = t
-            st["t_go"] = t + car.wait
+        if (
+            np.isfinite(self.cut_trigger[k])
+            and not np.isfinite(st["t_go"])
+            and t >= self.cut_trigger[k] + car.wait
+        ):
+            # it pulls out once it has indicated long enough, if the ego leaves it room to
+            if gap >= 10.0 + ego_v:
+                st["t_go"] = t
+            elif gap < 0.0 and not np.isfinite(st["t_cancel"]):
+                st["t_cancel"] = t
         moving = np.isfinite(st["t_go"]) and t >= st["t_go"]
         self.cut_s[k][f] = st["s"]
         if moving:
@@ -199,6 +209,8 @@ class ScenarioRunner:
             t_fine = (np.arange(len(s)) - self.sub) * self.dt
             merged = t_fine >= self.cut_state[k]["t_go"] + car.lateral_s
             indicating = np.isfinite(self.cut_trigger[k]) & (t_fine >= self.cut_trigger[k]) & ~merged
+            if np.isfinite(self.cut_state[k]["t_cancel"]):  # the ego went by first: it gives up
+                indicating &= t_fine < self.cut_state[k]["t_cancel"]
             lit = (blinking(t_fine, car.blink_phase) & indicating)[sample]
             moved = (t_fine >= self.cut_state[k]["t_go"])[sample]
             brake = brake_from(ds) & moved

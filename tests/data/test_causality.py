@@ -90,6 +90,18 @@ def corpora(tmp_path_factory) -> dict[str, Path]:
         with open(pkl, "wb") as f:
             pickle.dump(frames, f)
     out["navsim-no-dynamics"] = base / "navsim-no-dynamics"
+    # scenario worlds: lights, crossings, hazard and cut-in cars change nothing about causality
+    get_writer("navsim")(base / "navsim-light", logs=1, seconds=SECONDS, seed=2, scenarios="light")
+    out["navsim-light"] = base / "navsim-light"
+    get_writer("nuscenes")(
+        base / "nuscenes-pedestrian",
+        logs=1,
+        seconds=SECONDS,
+        seed=2,
+        image_size=(320, 180),
+        scenarios="pedestrian",
+    )
+    out["nuscenes-pedestrian"] = base / "nuscenes-pedestrian"
     get_writer("covla")(base / "covla", logs=1, seconds=SECONDS, seed=0, image_size=(192, 120))
     out["covla"] = base / "covla"
     get_writer("drivingdojo")(base / "drivingdojo", logs=1, seconds=SECONDS, seed=0, image_size=(160, 96))
@@ -123,6 +135,8 @@ CASES = [
     ("nuscenes-no-can", "nuscenes", {}),
     ("navsim", "navsim", {}),
     ("navsim-no-dynamics", "navsim", {}),
+    ("navsim-light", "navsim", {}),
+    ("nuscenes-pedestrian", "nuscenes", {}),
     ("covla", "covla", {}),
     ("covla", "covla", {"yaw": "yaw_rate"}),
     ("covla", "covla", {"yaw": "steering"}),

@@ -1,0 +1,231 @@
+"""Scenario families of the synthetic world: they happen, they are reproducible, they are off by
+default (the plain world is bit-for-bit what it was), and every format writes and converts them."""
+
+from __future__ import annotations
+
+import hashlib
+from pathlib import Path
+
+import numpy as np
+import polars as pl
+import pytest
+
+from dawn_data.dataset import Dataset
+from dawn_data.synth import get_writer, render
+from dawn_data.synth.scenarios import CROSSING_WIDTH, FAMILIES, WINDOW_FAMILIES, parse_scenarios
+from dawn_data.synth.world import EGO_LENGTH, simulate_log
+from tests.fixtures.data_cli import run
+
+SECONDS = 20.0
+
+# sha256 of simulate_log(seed, index, 12 s, 10 Hz): ego table, every track's id, category and
+# states, and the 256x128 front image of the middle step, as the plain world wrote them before
+# scenarios existed
+PLAIN_WORLD = {
+    (0, 0): "8e4ec9de30900179c86e80714af9112024d8ecd1f724d5bb35e3ed0be69f4e08",
+    (0, 3): "5d4412fae19829aa025cb1b7e2136f591f19bbf104edae61345a93036971a59d",
+    (7, 1): "611e95857d5810887bfb2d4a511d7fcf7e4498dae5e34a3a707c9535cca5b8a4",
+}
+
+
+def _digest(log) -> str:
+    h = hashlib.sha256()
+    h.update(np.ascontiguousarray(log.ego).tobytes())
+    for tr in log.tracks:
+        h.update(tr.track_id.encode())
+        h.update(tr.category.encode())
+        h.update(np.ascontiguousarray(tr.states).tobytes())
+    h.update(render.render(log, log.n // 2, render.front_camera(256, 128)).tobytes())
+    return h.hexdigest()
+
+
+@pytest.mark.parametrize(("seed", "index"), sorted(PLAIN_WORLD))
+def test_without_scenarios_the_world_is_the_plain_one(seed, index):
+    for scenarios in ((), "", None):
+        log = simulate_log(seed, index, seconds=12.0, hz=10.0, scenarios=scenarios)
+        assert _digest(log) == PLAIN_WORLD[(seed, index)]
+        assert log.scenario is None and log.families is None and not log.signals
+
+
+def test_parse_scenarios():
+    assert parse_scenarios("cutin, light") == ("light", "cutin")
+    assert parse_scenarios("all") == FAMILIES
+    assert parse_scenarios("") == ()
+    with pytest.raises(ValueError, match="zebra"):
+        parse_scenarios("light,zebra")
+
+
+def _logs(family: str, count: int = 30):
+    logs = [simulate_log(5, i, SECONDS, 10.0, family) for i in range(count)]
+    return [log for log in logs if log.scenario == family]
+
+
+def _along(log, i: int) -> tuple[float, float]:
+    return log.road.project(log.ego[i, :2])
+
+
+def test_scenarios_are_reproducible_and_vary_with_the_index():
+    a = simulate_log(3, 2, SECONDS, 10.0, "all")
+    b = simulate_log(3, 2, SECONDS, 10.0, "all")
+    assert _digest(a) == _digest(b) and list(a.families) == list(b.families)
+    signals = [simulate_log(3, i, SECONDS, 10.0, "light").signals for i in range(6)]
+    offsets = {round(s[0].offset, 6) for s in signals if s}
+    assert len(offsets) >= 2  # light phases differ from log to log
+
+
+def test_the_ego_stops_before_a_red_light_and_goes_on_green():
+    stops, goes = 0, 0
+    for log in _logs("light"):
+        v = log.ego[:, 4]
+        for sig in log.signals:
+            for i in range(log.n):
+                dist = sig.s_line - (_along(log, i)[0] + EGO_LENGTH / 2)
+                if sig.states[i] == "red" and 0.0 < dist < 10.0 and v[i] < 0.3:
+                    stops += 1
+                    # it stays behind the line while red, then drives off once green
+                    later = [j for j in range(i, log.n) if sig.states[j] == "green"]
+                    red = [j for j in range(i, log.n) if sig.states[j] == "red"]
+                    assert all(sig.s_line - (_along(log, j)[0] + EGO_LENGTH / 2) > 0 for j in red[:20])
+                    if later and later[0] + 25 < log.n:
+                        assert v[later[0] + 25] > 1.0
+                        goes += 1
+                    break
+    assert stops >= 3 and goes >= 1
+
+
+def test_the_ego_yields_to_pedestrians_on_the_crossing():
+    waits = 0
+    for log in _logs("pedestrian", 40):
+        walkers = [t for t in log.tracks if t.role == "pedestrian"]
+        assert walkers and all(t.category == "human.pedestrian.adult" for t in walkers)
+        for i in range(log.n):
+            s, _ = _along(log, i)
+            on_ego_half = [
+                t
+                for t in walkers
+                if -log.road.lane_width <= log.road.project(t.states[i, :2])[1] <= 0.0
+                and abs(log.road.project(t.states[i, :2])[0] - s) < 40.0
+            ]
+            ahead = any(c.s - CROSSING_WIDTH / 2 - (s + EGO_LENGTH / 2) > 0 for c in log.crossings)
+            if on_ego_half and ahead and log.ego[i, 4] < 1.5:
+                waits += 1
+                break
+        for t in walkers:  # never runs one over
+            gap = np.hypot(*(t.states[:, :2] - log.ego[:, :2]).T)
+            assert gap.min() > EGO_LENGTH / 2
+    assert waits >= 2
+
+
+def test_the_ego_stops_behind_or_overtakes_a_stopped_car_with_hazard_lights():
+    overtakes = stops = 0
+    for log in _logs("stopped"):
+        cars = [t for t in log.tracks if t.role == "stopped"]
+        for car in cars:
+            assert car.indicator == "hazard" and car.blinker.any() and not car.blinker.all()
+            gap = np.hypot(*(car.states[:, :2] - log.ego[:, :2]).T)
+            assert (
+                gap.min() > (EGO_LENGTH + car.length) / 2 - 1.0
+                or np.abs([_along(log, i)[1] for i in range(log.n)]).max() > 0
+            )  # close only when beside it in the other lane
+        lateral = np.array([_along(log, i)[1] for i in range(log.n)])
+        overtakes += bool(lateral.max() > 0.5)
+        stops += bool(log.ego[:, 4].min() < 0.3)
+        for tr in log.tracks:  # no oncoming vehicle is hit while overtaking
+            if tr.role == "oncoming":
+                gap = np.hypot(*(tr.states[:, :2] - log.ego[:, :2]).T)
+                assert np.nanmin(np.where(np.isfinite(gap), gap, np.inf)) > 2.5
+    assert overtakes >= 1 and stops >= 1
+
+
+def test_a_parked_car_pulls_out_and_the_ego_follows_it():
+    seen = 0
+    for log in _logs("cutin"):
+        car = next(t for t in log.tracks if t.role == "cutin")
+        d = np.array([log.road.project(car.states[i, :2])[1] for i in range(log.n)])
+        if d[-1] - d[0] > 1.5:  # it moved into the lane during the log
+            seen += 1
+            assert car.blinker.any()
+            gap = np.hypot(*(car.states[:, :2] - log.ego[:, :2]).T)
+            assert gap.min() > (EGO_LENGTH + car.length) / 2
+    assert seen >= 2
+
+
+def test_every_step_has_a_family():
+    for family in FAMILIES:
+        for log in _logs(family, 10):
+            assert set(log.families) <= set(WINDOW_FAMILIES) and family in set(log.families)
+
+
+# ---------------------------------------------------------------------------------------------
+# Every format, scenarios on: write, convert, validate
+
+
+WRITE_ARGS = {
+    "nuscenes": {"image_size": (320, 180)},
+    "navsim": {},
+    "covla": {"image_size": (192, 120)},
+    "drivingdojo": {"image_size": (160, 96)},
+    "mcap": {"image_size": (96, 54)},
+}
+
+
+@pytest.mark.parametrize("source", sorted(WRITE_ARGS))
+def test_each_format_round_trips_with_scenarios(source, tmp_path):
+    src = tmp_path / "src"
+    # seed 13: a pedestrian log and a light log
+    get_writer(source)(src, logs=2, seconds=8.0, seed=13, scenarios="all", **WRITE_ARGS[source])
+    out = tmp_path / "out"
+    code, text = run("convert", source, "--src", src, "--out", out)
+    assert code == 0, text
+    code, text = run("validate", out)
+    assert code == 0, text
+    frames = pl.read_parquet(out / "data")
+    if source == "navsim":
+        assert set(frames["scenario"].drop_nulls()) <= set(WINDOW_FAMILIES)
+        assert frames["scenario"].null_count() == 0
+    if source in ("navsim", "nuscenes"):
+        categories = set(frames.explode("agents")["agents"].struct.field("category").drop_nulls())
+        assert any("pedestrian" in c for c in categories), categories
+
+
+def test_navsim_records_the_lights_and_families_of_the_world(tmp_path):
+    seed = 2
+    src = tmp_path / "src"
+    get_writer("navsim")(src, logs=1, seconds=SECONDS, seed=seed, scenarios="light")
+    out = tmp_path / "out"
+    assert run("convert", "navsim", "--src", src, "--out", out)[0] == 0
+    ds = Dataset(out)
+    frames = ds.frames().sort("frame_index")
+    log = simulate_log(seed, 0, SECONDS, 10.0, "light")
+    assert log.scenario == "light" and log.signals
+    lights = frames["traffic_lights"].to_list()
+    for k, row in enumerate(lights):
+        i = 5 * k  # 2 Hz frames of the 10 Hz simulation
+        assert [x["red"] for x in row] == [s.states[i] == "red" for s in log.signals]
+        for x, sig in zip(row, log.signals):
+            stop = log.road.point(sig.s_line, -log.road.lane_width / 2)
+            assert np.hypot(x["stop_x"] - stop[0], x["stop_y"] - stop[1]) < 1e-6
+    assert frames["scenario"].to_list() == [str(f) for f in log.families[::5]]
+    assert any(any(x["red"] for x in row) for row in lights)
+
+
+def test_cli_scenarios_option(tmp_path):
+    code, text = run(
+        "synth", "navsim", "--out", tmp_path / "a", "--logs", "1", "--seconds", "4", "--scenarios", "zebra"
+    )
+    assert code != 0 and "zebra" in text and not Path(tmp_path / "a").exists()
+
+
+def test_official_devkit_loads_a_scenario_corpus(tmp_path):
+    import subprocess
+    import sys
+
+    src = tmp_path / "nuscenes"
+    get_writer("nuscenes")(src, logs=2, seconds=6.0, seed=13, scenarios="all", image_size=(320, 180))
+    code = (
+        f"from nuscenes.nuscenes import NuScenes; n = NuScenes('v1.0-mini', r'{src}', verbose=False); "
+        "print(len(n.scene), len(n.sample), sorted({a['category_name'].split('.')[0] for a in n.sample_annotation}))"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.split()[:2] == ["2", "24"] and "'human'" in out.stdout
