@@ -224,7 +224,8 @@ def test_official_devkit_loads_a_scenario_corpus(tmp_path):
     get_writer("nuscenes")(src, logs=2, seconds=6.0, seed=13, scenarios="all", image_size=(320, 180))
     code = (
         f"from nuscenes.nuscenes import NuScenes; n = NuScenes('v1.0-mini', r'{src}', verbose=False); "
-        "print(len(n.scene), len(n.sample), sorted({a['category_name'].split('.')[0] for a in n.sample_annotation}))"
+        "roots = sorted({a['category_name'].split('.')[0] for a in n.sample_annotation}); "
+        "print(len(n.scene), len(n.sample), roots)"
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
     assert out.returncode == 0, out.stderr
