@@ -298,9 +298,30 @@ def eval_command(
     else:
         notes.append("PDM score re-implemented on the unified schema, not NAVSIM's simulator (eval/pdms.py).")
     report["meta"].update(options)
+    if any(s.family is not None for s in windows.scenes):
+        sections, note = _family_sections(protocol, plans, windows.scenes, metric_options if nuscenes else {})
+        report["sections"] = sections
+        report["notes"] = [*report.get("notes", []), note]
     json_path, md_path = write_report(results, out, **report)
     typer.echo(md_path.read_text(encoding="utf-8"))
     typer.echo(f"wrote {json_path} and {md_path}", err=True)
+
+
+def _family_sections(protocol: str, plans: dict, scenes: list, metric_options: dict) -> tuple[dict, str]:
+    """Every metric per scenario family, and the privileged MLP's L2@3s gap in the notes."""
+    from dawn_model.eval.families import GAP_FAMILIES, information_gap, per_family
+    from dawn_model.evaluate import METHOD_MLP, METHOD_PRIVILEGED
+    from dawn_model.evaluate import score as score_plans
+
+    by_family = per_family(lambda p, s: score_plans(protocol, p, s, **metric_options), plans, scenes)
+    gaps = information_gap(by_family, METHOD_MLP, METHOD_PRIVILEGED)
+    shown = ", ".join(f"{f} {100 * gaps[f]:.0f} %" for f in GAP_FAMILIES if f in gaps)
+    note = (
+        "Privileged MLP: the ego-status MLP given the true scenario state at the anchor "
+        "(eval/privileged.py); its L2@3s below the ego-status MLP's, the information only the image "
+        f"holds: {shown or 'n/a'}."
+    )
+    return {f"{family} windows": rows for family, rows in by_family.items()}, note
 
 
 def _float_list(text: str, what: str) -> list[float]:

@@ -34,6 +34,7 @@ from dawn_model.train.video_data import clip_tensor
 PROTOCOL_POSES = {"nuscenes": 6, "navsim": 8}  # 3 s and 4 s at 0.5 s
 EVAL_SPLITS = ("val", "test")
 METHOD_CV, METHOD_MLP = "Constant velocity", "Ego-status MLP"
+METHOD_PRIVILEGED = "Privileged MLP"  # the ego-status MLP given the true scenario state (eval/privileged.py)
 
 
 def load_dawn(checkpoint: str | Path, device: torch.device) -> tuple[DAWN, Path]:
@@ -249,10 +250,18 @@ def score(
 
 
 def baselines(data: EvalWindows, protocol: str, epochs: int = 300, seed: int = 0) -> dict[str, np.ndarray]:
-    """Constant velocity and the ego-status MLP (trained on the dataset's train windows)."""
+    """Constant velocity and the ego-status MLP (trained on the dataset's train windows); with
+    scenario families in the windows (a scenario corpus) the privileged MLP as well."""
     if not data.train_scenes:
         raise DawnDataError(data.dataset.root, "no train windows to fit the ego-status MLP on")
     preds = baseline_predictions(
         data.train_scenes, data.scenes, PROTOCOL_POSES["navsim"], epochs=epochs, seed=seed
     )
-    return {METHOD_CV: preds["constant velocity"], METHOD_MLP: preds["ego-status MLP"]}
+    out = {METHOD_CV: preds["constant velocity"], METHOD_MLP: preds["ego-status MLP"]}
+    if any(s.family is not None for s in data.scenes):
+        from dawn_model.eval.privileged import PrivilegedMLP
+
+        mlp = PrivilegedMLP(PROTOCOL_POSES["navsim"], history=len(data.train_scenes[0].history), seed=seed)
+        mlp.fit(data.train_scenes, epochs=epochs)
+        out[METHOD_PRIVILEGED] = mlp.predict(data.scenes)
+    return out

@@ -123,6 +123,13 @@ class EgoStatusMLP:
         finally:
             torch.set_num_threads(previous)
 
+    def _input_statistics(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """(mean, std) that standardise the inputs, from the training inputs x (N, in_dim)."""
+        mean, std = x.mean(0), x.std(0, unbiased=False).clamp_min(1e-2)
+        # the one-hot command stays as it is: a command absent from training (std 0) must not explode
+        mean[COMMAND_SLICE], std[COMMAND_SLICE] = 0.0, 1.0
+        return mean, std
+
     def _fit(
         self,
         scenes: Sequence[Scene] | SceneBatch,
@@ -136,9 +143,7 @@ class EgoStatusMLP:
             raise ValueError(f"scenes have {batch.future.shape[1]} future frames, {self.num_poses} needed")
         y = torch.from_numpy(batch.future[:, : self.num_poses].reshape(len(batch), -1).astype(np.float32))
         m = self.model
-        mean, std = x.mean(0), x.std(0, unbiased=False).clamp_min(1e-2)
-        # the one-hot command stays as it is: a command absent from training (std 0) must not explode
-        mean[COMMAND_SLICE], std[COMMAND_SLICE] = 0.0, 1.0
+        mean, std = self._input_statistics(x)
         m.in_mean.copy_(mean)
         m.in_std.copy_(std)
         m.out_mean.copy_(y.mean(0))

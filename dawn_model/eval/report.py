@@ -61,11 +61,13 @@ def write_report(
     digits: int = 2,
     meta: Mapping[str, Any] | None = None,
     labels: Mapping[str, str] | None = None,
+    sections: Mapping[str, Results] | None = None,
 ) -> tuple[Path, Path]:
     """Write OUT.json and OUT.md (OUT without suffix); returns both paths.
 
-    The JSON holds {"title", "columns", "results", "notes", "meta"}; the Markdown a heading, the
-    table (columns headed by `labels` where given) and the notes as a list.
+    The JSON holds {"title", "columns", "results", "notes", "meta"} and, with `sections` (e.g. the
+    metrics per scenario family), "sections": {name: results}; the Markdown a heading, the table
+    (columns headed by `labels` where given), one sub-headed table per section and the notes as a list.
     """
     out = Path(out)
     stem = out.with_suffix("") if out.suffix in (".json", ".md") else out
@@ -77,8 +79,14 @@ def write_report(
         "notes": list(notes),
         "meta": dict(meta or {}),
     }
+    if sections:
+        payload["sections"] = {
+            name: {m: dict(row) for m, row in rows.items()} for name, rows in sections.items()
+        }
     json_path, md_path = stem.with_name(stem.name + ".json"), stem.with_name(stem.name + ".md")
     text = (f"# {title}\n\n" if title else "") + markdown_table(results, cols, digits, labels)
+    for name, rows in (sections or {}).items():
+        text += f"\n## {name}\n\n" + markdown_table(rows, None, digits, labels)
     if notes:
         text += "\n" + "".join(f"- {n}\n" for n in notes)
     write_text_atomic(json_path, json.dumps(payload, indent=2, allow_nan=True) + "\n")

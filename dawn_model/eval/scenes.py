@@ -19,7 +19,7 @@ value the source lacks stays NaN. A missing command is 3 (unknown).
 from __future__ import annotations
 
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 import polars as pl
@@ -42,7 +42,7 @@ from dawn_data.commands import UNKNOWN
 from dawn_data.dataset import Dataset, windows_filename
 from dawn_data.ego_status import anchor_status
 from dawn_data.errors import DawnDataError
-from dawn_data.geometry import box_corners, poses_in_frame, wrap_angle
+from dawn_data.geometry import box_corners, poses_in_frame, to_ego_frame, wrap_angle
 
 AGENT_RADIUS_M = 120.0  # boxes farther than this from the anchor at every frame cannot matter in 4-5 s
 ROUTE_MIN_STEP_M = 0.5  # route vertices closer than this to the previous one are dropped (standstill)
@@ -67,6 +67,8 @@ FRAME_COLUMNS = [
     "driving_command",
     "agents",
 ]
+# read where the dataset has them (scenario corpora; datasets written before they existed lack them)
+OPTIONAL_FRAME_COLUMNS = ["scenario", "traffic_lights"]
 
 
 def is_agent_category(category: str) -> bool:
@@ -116,6 +118,10 @@ class Scene:
     maps: dict[str, list]  # layer -> shapely polygons (anchor frame, clipped)
     route: np.ndarray  # (M, 3) recorded poses from the window's first frame to the end of the log
     speeds: np.ndarray  # (H + F,) recorded ego speed over the window's frames (m/s)
+    family: str | None = None  # the anchor frame's scenario family (frames column `scenario`)
+    # (L, 3) the traffic lights the anchor frame records: stop line x, y (anchor frame; NaN where
+    # unknown) and red (1.0) or not (0.0)
+    lights: np.ndarray = field(default_factory=lambda: np.empty((0, 3)))
 
     def gt_trajectory(self, num_poses: int) -> np.ndarray:
         """The recorded future: (num_poses, 3) poses at dt steps."""
@@ -183,6 +189,16 @@ def _route(ego: np.ndarray, first: int, anchor: int) -> np.ndarray:
     return poses[keep]
 
 
+def _lights_in_frame(lights: list | None, ox: float, oy: float, oyaw: float) -> np.ndarray:
+    """A frame's traffic_lights structs -> (L, 3) stop line x, y in the pose's frame and red."""
+    if not lights:
+        return np.empty((0, 3))
+    x = np.array([np.nan if v["stop_x"] is None else v["stop_x"] for v in lights], dtype=np.float64)
+    y = np.array([np.nan if v["stop_y"] is None else v["stop_y"] for v in lights], dtype=np.float64)
+    lx, ly = to_ego_frame(x, y, ox, oy, oyaw)
+    return np.stack([lx, ly, np.array([float(v["red"]) for v in lights])], axis=1)
+
+
 def scenes_from_log(
     log_id: str,
     frames: pl.DataFrame,
@@ -197,7 +213,8 @@ def scenes_from_log(
         raise DawnDataError(None, f"log {log_id}: frame_index is not 0, 1, 2, ... in the frames table")
     ego = np.stack([_float_column(frames, c) for c in ("ego_x", "ego_y", "ego_yaw")], axis=1)
     speed = np.hypot(_float_column(frames, "ego_vx"), _float_column(frames, "ego_vy"))
-    rows = frames.select([c for c in FRAME_COLUMNS if c not in ("agents",)]).to_dicts()
+    rows = frames.select([c for c in frames.columns if c not in ("agents", "traffic_lights")]).to_dicts()
+    lights = frames["traffic_lights"].to_list() if "traffic_lights" in frames.columns else None
     agents = frames["agents"].to_list()
     scenes = []
     for w in windows.iter_rows(named=True):
@@ -238,6 +255,8 @@ def scenes_from_log(
                 maps={layer: geoms_in_frame(g, ox, oy, oyaw, MAP_CLIP_M) for layer, g in maps.items()},
                 route=_route(ego, first, a),
                 speeds=window_speed,
+                family=rows[a].get("scenario"),
+                lights=_lights_in_frame(lights[a] if lights is not None else None, ox, oy, oyaw),
             )
         )
     return scenes
@@ -279,10 +298,11 @@ def load_scenes(
     logs = windows["log_id"].unique(maintain_order=True).to_list()
     if not logs:
         return []
+    scan = dataset.scan_frames()
+    present = set(scan.collect_schema().names())
     frames = (
-        dataset.scan_frames()
-        .filter(pl.col("log_id").is_in(logs))
-        .select(FRAME_COLUMNS)
+        scan.filter(pl.col("log_id").is_in(logs))
+        .select(FRAME_COLUMNS + [c for c in OPTIONAL_FRAME_COLUMNS if c in present])
         .collect()
         .sort("log_id", "frame_index")
     )

@@ -1,0 +1,156 @@
+"""The privileged baseline: the ego-status MLP given the true scenario state at the anchor.
+
+What only the image shows a camera-free planner (the light's phase, a pedestrian stepping out, a
+car stopped in the lane, a parked car pulling out) is handed to this MLP as numbers, read from
+what the unified dataset records at the anchor frame: its `traffic_lights` (state and stop line)
+and its agents' boxes, categories and velocities, with the map's lanes to tell which boxes are on
+the ego's path. Nothing after the anchor is used. The gap between the ego-status MLP and this one
+is the information a planner can only get from the camera; per scenario family it says where.
+
+Features (`SCENARIO_FEATURES`, distances in metres along the anchor's x axis, capped at RANGE_M
+when nothing is there):
+
+* light: a stop line ahead is recorded, it is red, its distance;
+* pedestrian: the nearest pedestrian ahead near the road, its distance, lateral offset and lateral
+  velocity (walking towards the ego's path or away);
+* stopped: the nearest vehicle standing (< 0.5 m/s) in the ego's lane, its distance;
+* lead: the nearest vehicle in the ego's lane, its distance and speed;
+* joining: the nearest vehicle moving off the shoulder in the ego's direction (not yet in the
+  lane), its distance and lateral offset.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import numpy as np
+import shapely
+import torch
+
+from dawn_data.anchor_frame import BOX_VX, BOX_VY, BOX_X, BOX_Y
+from dawn_model.eval.baselines import _MLP, EgoStatusMLP, ego_status_features
+from dawn_model.eval.scenes import Scene, SceneBatch, stack_scenes
+
+RANGE_M = 100.0  # farther than this ahead counts as nothing there
+LANE_HALF_WIDTH = 1.9  # the ego lane's half width where the map has no lanes, m
+PEDESTRIAN_ROOTS = ("human", "pedestrian")
+SCENARIO_FEATURES = (
+    "light_present",
+    "light_red",
+    "light_distance",
+    "pedestrian_present",
+    "pedestrian_distance",
+    "pedestrian_lateral",
+    "pedestrian_lateral_speed",
+    "stopped_present",
+    "stopped_distance",
+    "lead_present",
+    "lead_distance",
+    "lead_speed",
+    "joining_present",
+    "joining_distance",
+    "joining_lateral",
+)
+
+
+# fixed scales of the features (mean 0): a situation rare or absent in training (a pedestrian in a
+# small corpus) must not land hundreds of standard deviations out
+FEATURE_SCALES = {"present": 1.0, "red": 1.0, "distance": 25.0, "lateral": 5.0, "speed": 5.0}
+
+
+def _scale(name: str) -> float:
+    return next(v for k, v in FEATURE_SCALES.items() if name.endswith(k))
+
+
+def _ego_lane(scene: Scene):
+    """The lane polygon the ego stands in at the anchor (anchor frame), None without one."""
+    origin = shapely.Point(0.0, 0.0)
+    lanes = [g for g in scene.maps.get("lane", []) if g.contains(origin)]
+    return min(lanes, key=lambda g: g.area) if lanes else None
+
+
+def scenario_state(scene: Scene) -> np.ndarray:
+    """(len(SCENARIO_FEATURES),) float32 features of one scene at its anchor (see module docstring)."""
+    out = np.zeros(len(SCENARIO_FEATURES), dtype=np.float64)
+    f = dict.fromkeys(SCENARIO_FEATURES, 0.0)
+    for key in (
+        "light_distance",
+        "pedestrian_distance",
+        "stopped_distance",
+        "lead_distance",
+        "joining_distance",
+    ):
+        f[key] = RANGE_M
+    lights = scene.lights[np.isfinite(scene.lights[:, 0])] if len(scene.lights) else scene.lights
+    ahead = lights[(lights[:, 0] > 0.0) & (lights[:, 0] < RANGE_M) & (np.abs(lights[:, 1]) < 10.0)]
+    if len(ahead):
+        nearest = ahead[np.argmin(ahead[:, 0])]
+        f["light_present"], f["light_red"], f["light_distance"] = 1.0, float(nearest[2]), float(nearest[0])
+
+    boxes = scene.agents[0]
+    if len(boxes):
+        b = boxes.box
+        x, y = b[:, BOX_X], b[:, BOX_Y]
+        vx, vy = np.nan_to_num(b[:, BOX_VX]), np.nan_to_num(b[:, BOX_VY])
+        speed = np.hypot(vx, vy)
+        cats = [str(c).lower() for c in boxes.category]
+        walker = np.array([c.split(".")[0] in PEDESTRIAN_ROOTS for c in cats], dtype=bool)
+        vehicle = np.array([c.startswith("vehicle") for c in cats], dtype=bool)
+        front = (x > 0.0) & (x < RANGE_M)
+        lane = _ego_lane(scene)
+        if lane is not None:
+            in_lane = shapely.contains_xy(lane, x, y)
+        else:
+            in_lane = np.abs(y) < LANE_HALF_WIDTH
+        sel = walker & front & (np.abs(y) < 12.0)
+        if sel.any():
+            j = np.flatnonzero(sel)[np.argmin(x[sel])]
+            f.update(
+                pedestrian_present=1.0,
+                pedestrian_distance=float(x[j]),
+                pedestrian_lateral=float(y[j]),
+                pedestrian_lateral_speed=float(vy[j]),
+            )
+        sel = vehicle & front & in_lane & (speed < 0.5)
+        if sel.any():
+            f.update(stopped_present=1.0, stopped_distance=float(np.min(x[sel])))
+        sel = vehicle & front & in_lane
+        if sel.any():
+            j = np.flatnonzero(sel)[np.argmin(x[sel])]
+            f.update(lead_present=1.0, lead_distance=float(x[j]), lead_speed=float(vx[j]))
+        sel = vehicle & front & ~in_lane & (vx > 0.3) & (np.abs(y) < 8.0)
+        if sel.any():
+            j = np.flatnonzero(sel)[np.argmin(x[sel])]
+            f.update(joining_present=1.0, joining_distance=float(x[j]), joining_lateral=float(y[j]))
+    out[:] = [f[k] for k in SCENARIO_FEATURES]
+    return out.astype(np.float32)
+
+
+def scenario_states(scenes: Sequence[Scene]) -> np.ndarray:
+    """(B, len(SCENARIO_FEATURES)) features of many scenes."""
+    return np.stack([scenario_state(s) for s in scenes]) if scenes else np.zeros((0, len(SCENARIO_FEATURES)))
+
+
+class PrivilegedMLP(EgoStatusMLP):
+    """The ego-status MLP with the scenario state of each scene appended to its inputs."""
+
+    def __init__(self, num_poses: int, history: int = 4, hidden: int = 256, seed: int = 0) -> None:
+        super().__init__(num_poses, history, hidden, seed)
+        torch.manual_seed(seed)
+        self.model = _MLP(9 + 3 * (history - 1) + len(SCENARIO_FEATURES), 3 * num_poses, hidden)
+
+    def _input_statistics(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        n = len(SCENARIO_FEATURES)
+        mean, std = super()._input_statistics(x)
+        mean[-n:] = 0.0
+        std[-n:] = torch.tensor([_scale(k) for k in SCENARIO_FEATURES], dtype=std.dtype)
+        return mean, std
+
+    def _inputs(self, scenes: Sequence[Scene] | SceneBatch) -> tuple[SceneBatch, torch.Tensor]:
+        if isinstance(scenes, SceneBatch):
+            raise TypeError("the privileged MLP reads each scene's agents and lights: pass the scenes")
+        batch = stack_scenes(scenes)
+        if batch.history.shape[1] != self.history:
+            raise ValueError(f"model expects {self.history} history frames, got {batch.history.shape[1]}")
+        x = np.concatenate([ego_status_features(batch), scenario_states(scenes)], axis=1)
+        return batch, torch.from_numpy(x)

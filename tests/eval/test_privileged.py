@@ -1,0 +1,121 @@
+"""The privileged MLP's scenario state, its edge over the ego-status MLP where the state decides the
+future, and metrics per scenario family."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+from shapely.geometry import box
+
+from dawn_model.eval.baselines import EgoStatusMLP
+from dawn_model.eval.families import L2_3S, family_groups, information_gap, l2_at, per_family
+from dawn_model.eval.privileged import SCENARIO_FEATURES, PrivilegedMLP, scenario_state
+from dawn_model.eval.report import write_report
+from dawn_model.eval.scenes import Boxes, Scene
+
+DT = 0.5
+EGO_LANE = box(-100, -1.75, 250, 1.75)
+OTHER_LANE = box(-100, 1.75, 250, 5.25)
+F = {name: i for i, name in enumerate(SCENARIO_FEATURES)}
+
+
+def scene(speed: float, rows=(), lights=None, family=None, future_speed=None, wid="log/00003") -> Scene:
+    """Straight road along x; the ego drives at `speed` and, in the future, at `future_speed`."""
+    v_f = speed if future_speed is None else future_speed
+    boxes = Boxes(
+        np.array([r[0] for r in rows], dtype=object),
+        np.array([r[1] for r in rows], dtype=object),
+        np.array([r[2] for r in rows], dtype=np.float64).reshape(-1, 7),
+    )
+    return Scene(
+        window_id=wid,
+        log_id=wid.split("/")[0],
+        anchor_frame=3,
+        dt=DT,
+        history=np.array([[speed * DT * (k - 3), 0.0, 0.0] for k in range(4)]),
+        future=np.array([[v_f * DT * k, 0.0, 0.0] for k in range(1, 9)]),
+        velocity=np.array([speed, 0.0]),
+        acceleration=np.zeros(2),
+        yaw_rate=0.0,
+        command=1,
+        agents=[boxes] * 9,
+        maps={"lane": [EGO_LANE, OTHER_LANE]},
+        route=np.zeros((1, 3)),
+        speeds=np.full(12, speed),
+        family=family,
+        lights=np.empty((0, 3)) if lights is None else np.asarray(lights, dtype=np.float64),
+    )
+
+
+def test_scenario_state_reads_lights_pedestrians_and_vehicles_on_the_path():
+    rows = [
+        ("p", "pedestrian", (30.0, -4.0, 1.57, 0.5, 0.6, 0.0, 1.4)),
+        ("s", "vehicle.car", (45.0, 0.2, 0.0, 4.5, 1.9, 0.0, 0.0)),  # stopped in the ego lane
+        ("o", "vehicle.car", (20.0, 3.5, 3.14, 4.5, 1.9, -8.0, 0.0)),  # oncoming: not on the path
+        ("j", "vehicle.car", (25.0, -3.0, 0.3, 4.5, 1.9, 3.0, 1.0)),  # pulling out of the shoulder
+        ("b", "vehicle.car", (-10.0, 0.0, 0.0, 4.5, 1.9, 0.0, 0.0)),  # behind: ignored
+    ]
+    f = scenario_state(scene(8.0, rows, lights=[[55.0, -1.7, 1.0], [-5.0, -1.7, 0.0]]))
+    assert f[F["light_present"]] == 1 and f[F["light_red"]] == 1 and f[F["light_distance"]] == 55.0
+    assert f[F["pedestrian_present"]] == 1 and f[F["pedestrian_distance"]] == 30.0
+    assert f[F["pedestrian_lateral"]] == -4.0 and f[F["pedestrian_lateral_speed"]] == pytest.approx(1.4)
+    assert f[F["stopped_present"]] == 1 and f[F["stopped_distance"]] == 45.0
+    assert f[F["lead_distance"]] == 45.0 and f[F["lead_speed"]] == 0.0
+    assert f[F["joining_present"]] == 1 and f[F["joining_distance"]] == 25.0
+    empty = scenario_state(scene(8.0))
+    assert empty[F["light_present"]] == 0 and empty[F["stopped_present"]] == 0
+    assert empty[F["light_distance"]] == empty[F["stopped_distance"]] == 100.0
+
+
+def _light_scenes(n: int, seed: int) -> list[Scene]:
+    """Same ego status everywhere; the ego stops (speed 0) when a light 30 m ahead is red, else goes on."""
+    rng = np.random.default_rng(seed)
+    out = []
+    for i in range(n):
+        red = bool(rng.random() < 0.5)
+        v = float(rng.uniform(7.0, 9.0))
+        out.append(
+            scene(v, lights=[[30.0, -1.7, float(red)]], future_speed=0.0 if red else v, wid=f"l{i}/00003")
+        )
+    return out
+
+
+def test_the_privileged_mlp_knows_what_the_ego_status_cannot():
+    train, test = _light_scenes(300, 0), _light_scenes(100, 1)
+    ego = EgoStatusMLP(8, history=4, hidden=64)
+    ego.fit(train, epochs=150)
+    privileged = PrivilegedMLP(8, history=4, hidden=64)
+    privileged.fit(train, epochs=150)
+    e, p = l2_at(ego.predict(test), test), l2_at(privileged.predict(test), test)
+    # the ego-status MLP can only hedge between stopping and going (about half the 3 s distance)
+    assert e > 5.0 and p < 0.3 * e
+
+
+def test_privileged_mlp_save_load(tmp_path):
+    train = _light_scenes(20, 0)
+    m = PrivilegedMLP(8, history=4, hidden=16)
+    m.fit(train, epochs=3)
+    m.save(tmp_path / "p.safetensors")
+    back = PrivilegedMLP.load(tmp_path / "p.safetensors")
+    np.testing.assert_allclose(back.predict(train), m.predict(train))
+
+
+def test_metrics_per_family_and_the_gap(tmp_path):
+    scenes = [
+        scene(8.0, family=f, wid=f"{f}{i}/00003") for i, f in enumerate(["light", "bend", "light", None])
+    ]
+    truth = np.stack([s.future for s in scenes])
+    plans = {"Ego-status MLP": truth + [2.0, 0.0, 0.0], "Privileged MLP": truth + [0.5, 0.0, 0.0]}
+    assert family_groups(scenes) == {"bend": [1], "light": [0, 2]}
+    assert l2_at(plans["Ego-status MLP"], scenes) == pytest.approx(2.0)
+    rows = per_family(lambda p, s: {name: {"n": float(len(s))} for name in p}, plans, scenes)
+    assert rows["light"]["Privileged MLP"] == {"windows": 2.0, L2_3S: pytest.approx(0.5), "n": 2.0}
+    gaps = information_gap(rows, "Ego-status MLP", "Privileged MLP")
+    assert gaps["light"] == pytest.approx(0.75)
+    json_path, md_path = write_report(
+        {"Ego-status MLP": {"x": 1.0}}, tmp_path / "r", sections={"light windows": rows["light"]}
+    )
+    assert json.loads(json_path.read_text())["sections"]["light windows"]["Privileged MLP"]["windows"] == 2.0
+    assert "## light windows" in md_path.read_text()
