@@ -119,3 +119,21 @@ def test_metrics_per_family_and_the_gap(tmp_path):
     )
     assert json.loads(json_path.read_text())["sections"]["light windows"]["Privileged MLP"]["windows"] == 2.0
     assert "## light windows" in md_path.read_text()
+
+
+def test_the_eval_report_sections_per_family_and_the_gap_note():
+    from dawn_model.cli import _family_sections
+
+    scenes = [
+        scene(8.0, family=f, wid=f"{f}{i}/00003")
+        for i, f in enumerate(["light", "light", "stopped", "straight"])
+    ]
+    truth = np.stack([s.future for s in scenes])
+    plans = {"Ego-status MLP": truth + [2.0, 0.0, 0.0], "Privileged MLP": truth + [1.0, 0.0, 0.0]}
+    options = {"collision": ["geometric"], "partial_futures": "drop"}
+    sections, note = _family_sections("nuscenes", plans, scenes, options)
+    assert list(sections) == ["straight windows", "light windows", "stopped windows"]
+    light = sections["light windows"]
+    assert light["Privileged MLP"][L2_3S] == pytest.approx(1.0) and light["Ego-status MLP"]["windows"] == 2.0
+    assert light["Ego-status MLP"]["uniad/L2@3s"] == pytest.approx(2.0)
+    assert "light 50 %" in note and "stopped 50 %" in note
