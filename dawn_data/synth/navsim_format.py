@@ -33,6 +33,7 @@ from dawn_data.geometry import quaternion_wxyz_to_matrix, transform_matrix, yaw_
 from dawn_data.records import Agent, Camera
 from dawn_data.staging import staged_folder
 from dawn_data.synth import render
+from dawn_data.synth.scenarios import CROSSING_WIDTH
 from dawn_data.synth.world import MAX_SPEED, SynthLog, simulate_log
 
 CAMERAS = ("CAM_F0", "CAM_L0", "CAM_L1", "CAM_L2", "CAM_R0", "CAM_R1", "CAM_R2", "CAM_B0")
@@ -287,6 +288,7 @@ GPKG_LAYERS = {
 # way nuPlan controls its traffic lights; frames report `traffic_lights` by the connector's fid.
 OPTIONAL_LAYERS = {
     "lane_connectors": ("LINESTRING", '"exit_lane_fid" INTEGER, "entry_lane_fid" INTEGER'),
+    "crosswalks": ("POLYGON", '"creator_id" TEXT(256)'),
 }
 LANE_CONNECTOR_M = 10.0  # length of the controlled stretch past a stop line
 
@@ -328,6 +330,7 @@ def road_features(logs: list[SynthLog]) -> dict[str, list[dict]]:
     """
     rows: dict[str, list[dict]] = {name: [] for name in GPKG_LAYERS}
     connectors: list[dict] = []
+    crosswalks: list[dict] = []
     for log in logs:
         lanes = log.road.lanes()
         markings = log.road.lane_markings()
@@ -375,8 +378,17 @@ def road_features(logs: list[SynthLog]) -> dict[str, list[dict]]:
                     "entry_lane_fid": ego_lane,
                 }
             )
+        for cr in log.crossings:  # the zebra across both lanes
+            s = np.linspace(cr.s - CROSSING_WIDTH / 2, cr.s + CROSSING_WIDTH / 2, 5)
+            hw = log.road.lane_width
+            ring = np.vstack([log.road.point(s, -hw), log.road.point(s[::-1], hw)])
+            crosswalks.append(
+                {"fid": len(crosswalks) + 1, "geom": shapely.Polygon(ring), "creator_id": log.name}
+            )
     if connectors:
         rows["lane_connectors"] = connectors
+    if crosswalks:
+        rows["crosswalks"] = crosswalks
     return rows
 
 

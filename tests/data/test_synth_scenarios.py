@@ -183,6 +183,9 @@ def test_each_format_round_trips_with_scenarios(source, tmp_path):
     if source == "navsim":
         assert set(frames["scenario"].drop_nulls()) <= set(WINDOW_FAMILIES)
         assert frames["scenario"].null_count() == 0
+    if source == "navsim":  # the zebra crossing of the pedestrian log is a map polygon
+        ds = Dataset(out)
+        assert any(len(ds.map_polygons(log, "crosswalk")) for log in ds.log_ids)
     if source in ("navsim", "nuscenes"):
         categories = set(frames.explode("agents")["agents"].struct.field("category").drop_nulls())
         assert any("pedestrian" in c for c in categories), categories
