@@ -33,6 +33,16 @@ def _can_stop(v: float, dist: float, decel: float) -> bool:
     return v * v / (2.0 * max(dist, 0.1)) <= decel
 
 
+def _time_to_cover(distance: float, v: float, accel: float, cap: float) -> float:
+    """Seconds to drive `distance` m from speed v, accelerating at `accel` up to `cap` m/s."""
+    v = min(v, cap)
+    t_up = (cap - v) / accel
+    d_up = 0.5 * (v + cap) * t_up
+    if d_up >= distance:
+        return (-v + math.sqrt(v * v + 2.0 * accel * distance)) / accel
+    return t_up + (distance - d_up) / cap
+
+
 class ScenarioRunner:
     def __init__(self, plan: ScenarioPlan, road: Road, n_fine: int, dt: float, sub: int) -> None:
         self.plan, self.road, self.dt, self.sub = plan, road, dt, sub
@@ -131,7 +141,7 @@ class ScenarioRunner:
         """No oncoming vehicle reaches the stretch the overtake uses before the ego is back in lane."""
         zone_end = car.s + car.size[0] / 2 + 30.0
         distance = zone_end - ego.s
-        need = distance / max(0.5 * (ego.v + OVERTAKE_SPEED), 2.5) + 2.0
+        need = _time_to_cover(distance, ego.v, ego.idm_a, OVERTAKE_SPEED) + 2.0
         behind = onc_s + onc_len / 2 < ego.s - EGO_LENGTH
         far = onc_s - onc_len / 2 - onc_v * need > zone_end + 10.0
         return bool(np.all(behind | far))

@@ -14,14 +14,15 @@ world is exactly the plain one):
 * `cutin`: a car parked on the right shoulder indicates and pulls out into the ego lane when the
   ego is a random distance away; the ego then follows it.
 
-Every random quantity (which family a log gets, where its sites are, the light phases, the
-trigger distances) is drawn from its own generator seeded by (seed, index), apart from the plain
-world's, so history and ego status cannot tell when an event comes: only the image can. Each
-log holds one family (or none: a plain log with its lead vehicle), at sites spaced along the road.
+Every random quantity (where a log's sites are, the light phases, the trigger distances) is drawn
+from its own generator seeded by (seed, index), apart from the plain world's, so history and ego
+status cannot tell when an event comes: only the image can. Log i holds family i mod (k + 1) of
+the k switched on, the last being none (a plain log with its lead vehicle), at sites spaced along
+the road.
 
-`family_at` labels each step with the family in play: the scenario site within FAMILY_RANGE_M
-ahead of the ego's front bumper, else `bend` when the road within that range bends (radius under
-MAX_RADIUS), else `straight`. The label reads the world at the step's time only.
+`ScenarioRunner.families` labels each step with the family in play: the scenario site within
+FAMILY_RANGE_M ahead of the ego's front bumper, else `bend` when the road within that range bends
+(radius under MAX_RADIUS), else `straight`. The label reads the world at the step's time only.
 """
 
 from __future__ import annotations
@@ -159,8 +160,10 @@ def plan_scenarios(
     if not families:
         return ScenarioPlan(None)
     rng = np.random.default_rng([0x5CE7_A210, seed, index])
-    options = [*families, None]  # a plain log now and then keeps car following in the corpus
-    family = options[int(rng.integers(len(options)))]
+    # logs take the families in turn, and a plain log (car following) after each round: every
+    # quarter of a corpus (its test split) holds them all; what happens when stays random
+    options = [*families, None]
+    family = options[index % len(options)]
     plan = ScenarioPlan(family)
     if family is None:
         return plan

@@ -681,6 +681,9 @@ def simulate_log(
 
         if plan.family is not None:
             lead = None  # the scenario is what the ego meets; a lead would drive through it
+        if plan.family == "stopped":  # thinner oncoming traffic: gaps to overtake through come up
+            keep = np.random.default_rng([0x5CE7_0C0C, seed, index]).random(len(onc)) < 0.4
+            onc, onc_meta = onc[keep], [m for m, k in zip(onc_meta, keep) if k]
         runner = ScenarioRunner(plan, road, n_fine, dt, sub)
         onc_len = np.array([size[0] for _, size in onc_meta])
 

@@ -16,7 +16,9 @@ when nothing is there):
 * stopped: the nearest vehicle standing (< 0.5 m/s) in the ego's lane, its distance;
 * lead: the nearest vehicle in the ego's lane, its distance and speed;
 * joining: the nearest vehicle moving off the shoulder in the ego's direction (not yet in the
-  lane), its distance and lateral offset.
+  lane), its distance and lateral offset;
+* oncoming: the nearest vehicle coming the other way ahead, its distance and speed (whether a gap
+  allows overtaking a stopped car).
 """
 
 from __future__ import annotations
@@ -50,6 +52,9 @@ SCENARIO_FEATURES = (
     "joining_present",
     "joining_distance",
     "joining_lateral",
+    "oncoming_present",
+    "oncoming_distance",
+    "oncoming_speed",
 )
 
 
@@ -73,14 +78,9 @@ def scenario_state(scene: Scene) -> np.ndarray:
     """(len(SCENARIO_FEATURES),) float32 features of one scene at its anchor (see module docstring)."""
     out = np.zeros(len(SCENARIO_FEATURES), dtype=np.float64)
     f = dict.fromkeys(SCENARIO_FEATURES, 0.0)
-    for key in (
-        "light_distance",
-        "pedestrian_distance",
-        "stopped_distance",
-        "lead_distance",
-        "joining_distance",
-    ):
-        f[key] = RANGE_M
+    for key in SCENARIO_FEATURES:
+        if key.endswith("distance"):
+            f[key] = RANGE_M
     lights = scene.lights[np.isfinite(scene.lights[:, 0])] if len(scene.lights) else scene.lights
     ahead = lights[(lights[:, 0] > 0.0) & (lights[:, 0] < RANGE_M) & (np.abs(lights[:, 1]) < 10.0)]
     if len(ahead):
@@ -122,6 +122,10 @@ def scenario_state(scene: Scene) -> np.ndarray:
         if sel.any():
             j = np.flatnonzero(sel)[np.argmin(x[sel])]
             f.update(joining_present=1.0, joining_distance=float(x[j]), joining_lateral=float(y[j]))
+        sel = vehicle & (x > -5.0) & (x < RANGE_M) & ~in_lane & (vx < -0.5) & (np.abs(y) < 8.0)
+        if sel.any():
+            j = np.flatnonzero(sel)[np.argmin(x[sel])]
+            f.update(oncoming_present=1.0, oncoming_distance=float(x[j]), oncoming_speed=float(-vx[j]))
     out[:] = [f[k] for k in SCENARIO_FEATURES]
     return out.astype(np.float32)
 

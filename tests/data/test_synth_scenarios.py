@@ -84,8 +84,10 @@ def test_the_ego_stops_before_a_red_light_and_goes_on_green():
                     stops += 1
                     # it stays behind the line while red, then drives off once green
                     later = [j for j in range(i, log.n) if sig.states[j] == "green"]
-                    red = [j for j in range(i, log.n) if sig.states[j] == "red"]
-                    assert all(sig.s_line - (_along(log, j)[0] + EGO_LENGTH / 2) > 0 for j in red[:20])
+                    red = i
+                    while red < log.n and sig.states[red] == "red":  # this red phase
+                        assert sig.s_line - (_along(log, red)[0] + EGO_LENGTH / 2) > 0
+                        red += 1
                     if later and later[0] + 25 < log.n:
                         assert v[later[0] + 25] > 1.0
                         goes += 1
@@ -172,7 +174,7 @@ WRITE_ARGS = {
 @pytest.mark.parametrize("source", sorted(WRITE_ARGS))
 def test_each_format_round_trips_with_scenarios(source, tmp_path):
     src = tmp_path / "src"
-    # seed 13: a pedestrian log and a light log
+    # log 0 has lights, log 1 a zebra crossing
     get_writer(source)(src, logs=2, seconds=8.0, seed=13, scenarios="all", **WRITE_ARGS[source])
     out = tmp_path / "out"
     code, text = run("convert", source, "--src", src, "--out", out)

@@ -53,7 +53,7 @@ def test_scenario_state_reads_lights_pedestrians_and_vehicles_on_the_path():
     rows = [
         ("p", "pedestrian", (30.0, -4.0, 1.57, 0.5, 0.6, 0.0, 1.4)),
         ("s", "vehicle.car", (45.0, 0.2, 0.0, 4.5, 1.9, 0.0, 0.0)),  # stopped in the ego lane
-        ("o", "vehicle.car", (20.0, 3.5, 3.14, 4.5, 1.9, -8.0, 0.0)),  # oncoming: not on the path
+        ("o", "vehicle.car", (20.0, 3.5, 3.14, 4.5, 1.9, -8.0, 0.0)),  # oncoming, in the other lane
         ("j", "vehicle.car", (25.0, -3.0, 0.3, 4.5, 1.9, 3.0, 1.0)),  # pulling out of the shoulder
         ("b", "vehicle.car", (-10.0, 0.0, 0.0, 4.5, 1.9, 0.0, 0.0)),  # behind: ignored
     ]
@@ -64,6 +64,9 @@ def test_scenario_state_reads_lights_pedestrians_and_vehicles_on_the_path():
     assert f[F["stopped_present"]] == 1 and f[F["stopped_distance"]] == 45.0
     assert f[F["lead_distance"]] == 45.0 and f[F["lead_speed"]] == 0.0
     assert f[F["joining_present"]] == 1 and f[F["joining_distance"]] == 25.0
+    assert (
+        f[F["oncoming_present"]] == 1 and f[F["oncoming_distance"]] == 20.0 and f[F["oncoming_speed"]] == 8.0
+    )
     empty = scenario_state(scene(8.0))
     assert empty[F["light_present"]] == 0 and empty[F["stopped_present"]] == 0
     assert empty[F["light_distance"]] == empty[F["stopped_distance"]] == 100.0
