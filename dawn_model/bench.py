@@ -2,7 +2,9 @@
 
 Each measurement is the median over ``repeats`` runs after ``warmup`` runs, with the device synchronised
 around every run. Inputs are random tensors of the configured shapes: latency does not depend on their
-values. Components are timed on the same inputs the interaction loop would give them.
+values. Components are timed on the same inputs the interaction loop would give them. The plan is timed
+end to end with the configured K rounds and with K = 0 (the proposal alone), alternating run by run so
+that a busy moment of the machine hits both, and ``interaction_ratio`` gives what the rounds cost.
 """
 
 from __future__ import annotations
@@ -17,7 +19,7 @@ from dataclasses import dataclass
 import torch
 
 from dawn_model.dawn import DAWN, ActionState
-from dawn_model.modules.denoiser import PROPOSAL
+from dawn_model.modules.denoiser import PROPOSAL, Conditions
 
 
 @dataclass
@@ -26,6 +28,7 @@ class Timing:
     median_ms: float
     min_ms: float
     runs: int
+    rounds: int | None = None  # K of an end-to-end plan row; None for every other row
 
 
 def cpu_model() -> str:
@@ -70,8 +73,8 @@ def measure(fn: Callable[[], object], device: torch.device, repeats: int, warmup
     return times
 
 
-def _timing(name: str, times: list[float]) -> Timing:
-    return Timing(name, statistics.median(times), min(times), len(times))
+def _timing(name: str, times: list[float], rounds: int | None = None) -> Timing:
+    return Timing(name, statistics.median(times), min(times), len(times), rounds)
 
 
 @torch.no_grad()
@@ -128,7 +131,8 @@ def run_bench(
         # each round of the interaction loop, in order, as `DAWN.interact` runs it
         per_round: list[list[float]] = [[] for _ in range(icfg.rounds)]
         for i in range(warmup + repeats):
-            state: ActionState = model.solve(c, context, PROPOSAL, generator=gen)
+            shared = Conditions(model.denoiser, c)
+            state: ActionState = model.solve(shared, context, PROPOSAL, generator=gen)
             for k in range(icfg.rounds):
                 _sync(device)
                 start = time.perf_counter()
@@ -138,17 +142,51 @@ def run_bench(
                         z, c, state if icfg.action_to_world else None, steps, icfg.rollout_modes
                     )
                     if icfg.world_to_action:
-                        memory = model.denoiser.memory(c, future=z_fut)
-                state = model.solve(c, memory, k, state.trajectory, gen)
+                        memory = model.denoiser.memory(shared, future=z_fut)
+                state = model.solve(shared, memory, k, state.trajectory, gen)
                 _sync(device)
                 if i >= warmup:
                     per_round[k].append((time.perf_counter() - start) * 1e3)
         rows += [_timing(f"interactive round {k + 1}", t) for k, t in enumerate(per_round)]
-        timed(
-            f"plan end to end (K={icfg.rounds}, T_w={icfg.horizon_s:g} s)",
-            lambda: model.plan(video, ego, command, generator=gen),
+        rows += time_plans(
+            lambda k: model.plan(video, ego, command, rounds=k, generator=gen),
+            icfg.rounds,
+            icfg.horizon_s,
+            device,
+            repeats,
+            warmup,
         )
     return rows
+
+
+def time_plans(
+    plan: Callable[[int], object],
+    rounds: int,
+    horizon_s: float,
+    device: torch.device,
+    repeats: int,
+    warmup: int,
+) -> list[Timing]:
+    """The plan with ``rounds`` rounds and with none, alternating run by run: [K row, K = 0 row]."""
+    ks = [rounds, 0] if rounds else [0]
+    times: dict[int, list[float]] = {k: [] for k in ks}
+    for i in range(warmup + repeats):
+        for k in ks:
+            t = measure(lambda k=k: plan(k), device, 1, 0)
+            if i >= warmup:
+                times[k] += t
+    names = {k: f"plan end to end (K={k}, T_w={horizon_s:g} s)" for k in ks}
+    names[0] = "plan end to end (K=0: the proposal)"
+    return [_timing(names[k], times[k], rounds=k) for k in ks]
+
+
+def interaction_ratio(rows: list[Timing]) -> tuple[int, float] | None:
+    """(K, median plan latency at K rounds / at K = 0): what the interaction costs; None without both."""
+    plans = {r.rounds: r for r in rows if r.rounds is not None}
+    full = [k for k in plans if k > 0]
+    if not full or 0 not in plans:
+        return None
+    return full[0], plans[full[0]].median_ms / plans[0].median_ms
 
 
 def format_table(rows: list[Timing], info: dict[str, str], header: dict[str, str]) -> str:
@@ -163,4 +201,7 @@ def format_table(rows: list[Timing], info: dict[str, str], header: dict[str, str
         "|---|---:|---:|---:|",
     ]
     lines += [f"| {r.name} | {r.median_ms:.2f} | {r.min_ms:.2f} | {r.runs} |" for r in rows]
+    ratio = interaction_ratio(rows)
+    if ratio is not None:
+        lines += ["", f"interaction cost: plan at K = {ratio[0]} / plan at K = 0 = {ratio[1]:.2f}x (medians)"]
     return "\n".join(lines)

@@ -101,7 +101,10 @@ def bench(
         "dtype": dtype,
         "batch": str(batch),
         "modes": str(cfg.model.denoiser.modes),
-        "solver steps": str(cfg.model.diffusion.sample_steps),
+        "solver steps": f"{cfg.model.diffusion.sample_steps} (refinement from the hypothesis: "
+        f"{cfg.model.diffusion.refinement_steps})"
+        if cfg.model.denoiser.refine_start == "hypothesis"
+        else str(cfg.model.diffusion.sample_steps),
         "K": str(icfg.rounds),
         "T_w": f"{icfg.horizon_s:g} s",
         "latents": str(cfg.model.resampler.num_latents),
@@ -218,6 +221,13 @@ def eval_command(
         help="Inference-time switch: world-to-action (refinement reads the context z) or action-to-world "
         "(the rollout ignores the action). Trained ablations: `dawn-model ablate --train`.",
     ),
+    refine_steps: Optional[int] = typer.Option(
+        None,
+        "--refine-steps",
+        min=0,
+        help="Solver steps of refinements from the hypothesis (default: [model.diffusion] refine_steps; "
+        "0: sample_steps).",
+    ),
     out: Optional[Path] = typer.Option(
         None, "--out", help="Report path without suffix (default: next to the run)."
     ),
@@ -257,6 +267,8 @@ def eval_command(
 
     try:
         model, ckpt_path = load_dawn(checkpoint, dev)
+        if refine_steps is not None:
+            model.set_refine_steps(refine_steps)
         step("model loaded")
         windows = eval_windows(Dataset(data), model, splits, limit=limit, partial_futures=nuscenes)
         bar.write(
@@ -298,6 +310,10 @@ def eval_command(
     else:
         notes.append("PDM score re-implemented on the unified schema, not NAVSIM's simulator (eval/pdms.py).")
     report["meta"].update(options)
+    report["meta"]["solver_steps"] = {
+        "proposal": model.cfg.diffusion.sample_steps,
+        "refinement": model.cfg.diffusion.refinement_steps,
+    }
     json_path, md_path = write_report(results, out, **report)
     typer.echo(md_path.read_text(encoding="utf-8"))
     typer.echo(f"wrote {json_path} and {md_path}", err=True)

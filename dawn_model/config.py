@@ -111,6 +111,9 @@ class DiffusionConfig:
     beta_start: float = 0.0001
     beta_end: float = 0.02
     sample_steps: int = 5  # DPM-Solver++ steps per denoiser solve
+    # steps of a refinement solve that starts from the previous hypothesis ([model.denoiser] refine_start
+    # = "hypothesis"): it starts close to its answer, so it may need fewer; 0 means sample_steps
+    refine_steps: int = 0
     solver_order: Literal[1, 2] = 2
     timestep_spacing: Literal["linspace", "leading", "trailing"] = "linspace"
     # fraction of the schedule in use: training noises to timesteps below truncation * train_timesteps and
@@ -125,10 +128,18 @@ class DiffusionConfig:
         _positive(self, "train_timesteps", "sample_steps", "beta_start", "beta_end")
         if not 0 < self.truncation <= 1:
             raise ValueError(f"truncation = {self.truncation} must lie in (0, 1]")
-        if self.sample_steps > self.active_timesteps:
-            raise ValueError(
-                f"sample_steps = {self.sample_steps} exceeds the {self.active_timesteps} timesteps in use"
-            )
+        for key in ("sample_steps", "refine_steps"):
+            if getattr(self, key) > self.active_timesteps:
+                raise ValueError(
+                    f"{key} = {getattr(self, key)} exceeds the {self.active_timesteps} timesteps in use"
+                )
+        if self.refine_steps < 0:
+            raise ValueError(f"refine_steps = {self.refine_steps} must be >= 0 (0: sample_steps)")
+
+    @property
+    def refinement_steps(self) -> int:
+        """Solver steps of a refinement that starts from the previous hypothesis."""
+        return self.refine_steps or self.sample_steps
 
 
 @dataclass
@@ -294,6 +305,13 @@ class ModelConfig:
             raise ValueError(
                 "a model trained without refinement (train_rounds = 0 or horizon_s = 0) has only its "
                 f"proposal: rounds = {self.interaction.rounds} must be 0"
+            )
+        if self.diffusion.refinement_steps != self.diffusion.sample_steps and (
+            self.denoiser.refine_start != "hypothesis"
+        ):
+            raise ValueError(
+                "diffusion.refine_steps applies to refinements that start from the previous hypothesis; "
+                'with denoiser.refine_start = "anchors" every solve takes sample_steps'
             )
         if self.conditioning.history_poses >= self.encoder.frames:
             raise ValueError(

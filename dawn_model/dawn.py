@@ -13,7 +13,10 @@ Inference (the paper's Algorithm "DAWN Inference"):
 Every G call is a full DPM-Solver++ solve over M modes at once, from Gaussian noise or, with mode anchors
 ([model.denoiser] anchors), from each mode's anchor trajectory noised to the diffusion's truncation (a
 refinement with ``refine_start = "hypothesis"`` starts from a_k instead, so each round corrects the
-last). a_k is the denoised trajectory set of round k (normalised, (B, M, H, 3)) together with the action
+last, in ``[model.diffusion] refine_steps`` solver steps). What does not change between the solves of
+one sample is computed once per interaction (the condition tokens' memory part, each timestep's adaLN
+modulation: ``Conditions``) or once per solve (the memory's cross-attention keys / values, the role
+tokens). a_k is the denoised trajectory set of round k (normalised, (B, M, H, 3)) together with the action
 states it was decoded from.
 With ``rollout_modes = "all"`` each mode gets its own world rollout and its refinement tokens read only
 their own world; with ``"best"`` only the top-scoring mode is rolled out and its world is shared.
@@ -33,6 +36,7 @@ without, refinement on a proposal-only model) is refused.
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass, field
 
 import torch
@@ -42,7 +46,7 @@ from dawn_model.config import ModelConfig
 from dawn_model.diffusion import Diffusion
 from dawn_model.modules.action_head import ActionHead
 from dawn_model.modules.conditioning import ConditionEncoder
-from dawn_model.modules.denoiser import PROPOSAL, ActionDenoiser
+from dawn_model.modules.denoiser import PROPOSAL, ActionDenoiser, Conditions
 from dawn_model.modules.encoder import VJEPA2Encoder
 from dawn_model.modules.predictor import WorldPredictor
 from dawn_model.modules.resampler import AutoEncoderResampler
@@ -126,6 +130,20 @@ class DAWN(nn.Module):
         if den.anchors:  # (M, H, 3) metres; until fitted every anchor is the configured mean trajectory
             self.register_buffer("anchors", self.normalizer.mean.unsqueeze(0).repeat(den.modes, 1, 1))
         self.diffusion = Diffusion(cfg.diffusion)
+        self.refine_diffusion = self._refine_diffusion()
+
+    def _refine_diffusion(self) -> Diffusion:
+        """The sampler of refinements from the hypothesis: they start near their answer (refine_steps)."""
+        steps = self.cfg.diffusion.refinement_steps
+        return self.diffusion if steps == self.diffusion.steps else Diffusion(self.cfg.diffusion, steps=steps)
+
+    def set_refine_steps(self, steps: int) -> None:
+        """Solve refinements from the hypothesis in ``steps`` solver steps (0: sample_steps), as
+        ``[model.diffusion] refine_steps`` would: an inference-time setting, no weight depends on it.
+        Raises ``ValueError`` where the configuration refuses it."""
+        diffusion = dataclasses.replace(self.cfg.diffusion, refine_steps=steps)
+        self.cfg = dataclasses.replace(self.cfg, diffusion=diffusion)  # validated as a pipeline's is
+        self.refine_diffusion = self._refine_diffusion()
 
     @property
     def device(self) -> torch.device:
@@ -158,30 +176,42 @@ class DAWN(nn.Module):
 
     def solve(
         self,
-        c: Tensor,
+        c: Tensor | Conditions,
         memory: Memory,
         role: int = PROPOSAL,
         hypothesis: Tensor | None = None,
         generator: torch.Generator | None = None,
         planner: tuple[ActionDenoiser, ActionHead] | None = None,
     ) -> ActionState:
-        """One denoiser solve: ``sample_steps`` DPM-Solver++ steps from noise -> ActionState.
+        """One denoiser solve: DPM-Solver++ from noise -> ActionState, in ``sample_steps`` steps, or in
+        ``refine_steps`` when it starts from the hypothesis (refinement with refine_start = "hypothesis").
 
-        c (B, Nc, cond_dim); memory from ``denoiser.memory``; hypothesis (B, M, H, 3) for refinement roles.
+        c (B, Nc, cond_dim), or its ``Conditions`` for the solving denoiser to reuse across solves; memory
+        from ``denoiser.memory``; hypothesis (B, M, H, 3) for refinement roles.
         """
         denoiser, head = planner or (self.denoiser, self.action_head)
+        conditions = c if isinstance(c, Conditions) else Conditions(denoiser, c)
+        if conditions.denoiser is not denoiser:
+            raise ValueError("the conditions were computed for another denoiser")
+        c = conditions.c
         b = c.shape[0]
         kv = denoiser.project_memory(memory)  # the world does not change across solver steps
+        prior = self.mode_prior(b, hypothesis)
+        from_hypothesis = hypothesis is not None and prior is hypothesis
+        diffusion = self.refine_diffusion if from_hypothesis else self.diffusion
+        tokens = denoiser.role_tokens(role, hypothesis)  # fixed over the solve
         last: dict[str, Tensor] = {}
 
         def model_fn(x: Tensor, t: Tensor) -> Tensor:
-            states = denoiser(x, t.to(c.device).expand(b), c, kv, role, hypothesis)
+            mod = conditions.modulation(t)
+            ts = t.to(c.device).expand(b)
+            states = denoiser(x, ts, c, kv, role, hypothesis, modulation=mod, tokens=tokens)
             poses, logits = head(states)
             last["states"], last["logits"] = states, logits
             return poses
 
         noise = _noise((b, denoiser.modes, denoiser.poses, 3), c.device, generator)
-        x0 = self.diffusion.sample(model_fn, self.diffusion.initial(noise, self.mode_prior(b, hypothesis)))
+        x0 = diffusion.sample(model_fn, diffusion.initial(noise, prior))
         return ActionState(trajectory=x0, logits=last["logits"].float(), states=last["states"])
 
     def decode(self, state: ActionState) -> tuple[Tensor, Tensor]:
@@ -289,15 +319,18 @@ class DAWN(nn.Module):
         Options left as None take the trained value ([model.interaction]); see ``interaction``.
         """
         s = self.interaction(rounds, horizon_s, world_to_action, action_to_world, rollout_modes)
+        shared = Conditions(self.denoiser, c)  # the same for the proposal and every round
         if not self.cfg.interaction.interactive:
             if prompt is not None:
                 raise ValueError("a model without interaction has no refinement to take a trajectory prompt")
             z_fut = self.rollout(z, c, None, s.steps)
-            state = self.solve(c, self.denoiser.memory(c, future=z_fut), PROPOSAL, generator=generator)
+            state = self.solve(
+                shared, self.denoiser.memory(shared, future=z_fut), PROPOSAL, generator=generator
+            )
             return self._output([state], [z_fut])
-        context = self.denoiser.memory(c, context=z)
+        context = self.denoiser.memory(shared, context=z)
         if prompt is None:
-            state = self.solve(c, context, PROPOSAL, generator=generator)
+            state = self.solve(shared, context, PROPOSAL, generator=generator)
         else:
             if s.rounds < 1:
                 raise ValueError("refining a trajectory prompt needs at least one round")
@@ -321,8 +354,8 @@ class DAWN(nn.Module):
                     passive = self.rollout(z, c, None, s.steps) if passive is None else passive
                     z_fut = passive
                 worlds.append(z_fut)
-                memory = self.denoiser.memory(c, future=z_fut)
-            state = self.solve(c, memory, k, state.trajectory, generator)
+                memory = self.denoiser.memory(shared, future=z_fut)
+            state = self.solve(shared, memory, k, state.trajectory, generator)
             hypotheses.append(state)
         return self._output(hypotheses, worlds)
 

@@ -11,6 +11,10 @@ Truncation (``truncation < 1``) keeps only the low-noise start of the schedule, 
 planners do: training timesteps are drawn below ``truncation * train_timesteps``, the inference steps are
 spaced over that range, and a solve starts from a prior (the mode anchors) noised to its first step instead
 of from pure noise.
+
+A ``Diffusion`` samples in ``sample_steps`` steps unless built with another step count: refinement solves
+that start from the previous hypothesis use ``refine_steps`` (``DiffusionConfig.refinement_steps``), on
+the same schedule and truncation.
 """
 
 from __future__ import annotations
@@ -52,11 +56,22 @@ class Diffusion:
     the meta device); they are moved to the data's device where they meet it.
     """
 
-    def __init__(self, cfg: DiffusionConfig, prediction: Literal["sample", "epsilon"] = "sample") -> None:
+    def __init__(
+        self,
+        cfg: DiffusionConfig,
+        prediction: Literal["sample", "epsilon"] = "sample",
+        steps: int | None = None,
+    ) -> None:
+        """steps: solver steps per sample (model calls); ``cfg.sample_steps`` when None."""
         self.cfg = cfg
         self.prediction = prediction
+        self.steps = cfg.sample_steps if steps is None else steps
+        if not 1 <= self.steps <= cfg.active_timesteps:
+            raise ValueError(
+                f"{self.steps} solver steps: need 1 to {cfg.active_timesteps}, the timesteps in use"
+            )
         self.alphas_cumprod = torch.cumprod(1.0 - make_betas(cfg), dim=0)  # (T,) float32
-        self.timesteps = self._inference_timesteps(cfg.sample_steps)  # (steps,) int64, descending
+        self.timesteps = self._inference_timesteps(self.steps)  # (steps,) int64, descending
         sigmas = ((1 - self.alphas_cumprod) / self.alphas_cumprod) ** 0.5
         # sigma of each inference step, then 0 for the clean end point
         self.sigmas = torch.cat((sigmas[self.timesteps], torch.zeros(1, device="cpu"))).to(torch.float32)
@@ -111,7 +126,7 @@ class Diffusion:
         return (x - sigma * output) / alpha
 
     def sample(self, model_fn: ModelFn, x_T: Tensor) -> Tensor:
-        """Solve from noise x_T in ``sample_steps`` model calls; returns the clean sample (x_T's dtype)."""
+        """Solve from noise x_T in ``steps`` model calls; returns the clean sample (x_T's dtype)."""
         x = x_T.to(torch.float32)
         previous: Tensor | None = None
         last = len(self.timesteps) - 1

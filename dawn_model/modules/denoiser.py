@@ -17,9 +17,17 @@ zero-initialised, so an untrained block is the identity on its residual stream.
 
 The memory may be shared by all modes (B, S, dim) or given per mode (B, M, S, dim) when every mode has its
 own rolled-out world.
+
+What a solve (and the interaction loop around it) would otherwise recompute is computed once and passed
+back in: the memory's cross-attention keys / values (``project_memory``, fixed over a solve's steps), the
+role tokens (query, pose / mode embeddings and the hypothesis embedding, fixed over a solve) and, in
+``Conditions``, the memory's condition tokens and every timestep's adaLN modulation (fixed for one set of
+condition tokens c, so shared by the proposal and every round).
 """
 
 from __future__ import annotations
+
+from dataclasses import dataclass, field
 
 import torch
 from torch import Tensor, nn
@@ -29,6 +37,16 @@ from dawn_model.modules.conditioning import NUM_CONDITION_TOKENS, TimestepEmbedd
 from dawn_model.modules.layers import MLP, Attention, modulate
 
 PROPOSAL = -1  # role index of the proposal query; refinement round r uses role r >= 0
+
+Chunks = tuple[Tensor, ...]  # adaLN chunks, each (B, dim)
+
+
+@dataclass(frozen=True)
+class Modulation:
+    """The adaLN modulation at one timestep: the 9 chunks of every block and the final layer's 2."""
+
+    blocks: tuple[Chunks, ...]
+    final: Chunks
 
 
 class DiTBlock(nn.Module):
@@ -44,11 +62,13 @@ class DiTBlock(nn.Module):
         self.mlp = MLP(dim, int(dim * mlp_ratio))
         self.adaLN_modulation = nn.Sequential(nn.SiLU(), nn.Linear(dim, 9 * dim))
 
-    def forward(self, x: Tensor, cond: Tensor, memory_kv: tuple[Tensor, Tensor], modes: int) -> Tensor:
-        """x (B, M*H, dim); cond (B, dim); memory_kv from ``cross.project_context`` of the memory."""
-        (shift_sa, scale_sa, gate_sa, shift_ca, scale_ca, gate_ca, shift_mlp, scale_mlp, gate_mlp) = (
-            self.adaLN_modulation(cond).chunk(9, dim=-1)
-        )
+    def modulation(self, cond: Tensor) -> Chunks:
+        """The 9 adaLN chunks (each (B, dim)) of the conditioning vector cond (B, dim)."""
+        return self.adaLN_modulation(cond).chunk(9, dim=-1)
+
+    def forward(self, x: Tensor, mod: Chunks, memory_kv: tuple[Tensor, Tensor], modes: int) -> Tensor:
+        """x (B, M*H, dim); mod from ``modulation``; memory_kv from ``cross.project_context``."""
+        (shift_sa, scale_sa, gate_sa, shift_ca, scale_ca, gate_ca, shift_mlp, scale_mlp, gate_mlp) = mod
         x = x + gate_sa.unsqueeze(1) * self.attn(modulate(self.norm1(x), shift_sa, scale_sa))
         h = modulate(self.norm2(x), shift_ca, scale_ca)
         k, v = memory_kv
@@ -69,8 +89,11 @@ class FinalLayer(nn.Module):
         self.norm = nn.LayerNorm(dim, elementwise_affine=False, eps=1e-6)
         self.adaLN_modulation = nn.Sequential(nn.SiLU(), nn.Linear(dim, 2 * dim))
 
-    def forward(self, x: Tensor, cond: Tensor) -> Tensor:
-        shift, scale = self.adaLN_modulation(cond).chunk(2, dim=-1)
+    def modulation(self, cond: Tensor) -> Chunks:
+        return self.adaLN_modulation(cond).chunk(2, dim=-1)
+
+    def forward(self, x: Tensor, mod: Chunks) -> Tensor:
+        shift, scale = mod
         return modulate(self.norm(x), shift, scale)
 
 
@@ -144,16 +167,26 @@ class ActionDenoiser(nn.Module):
         nn.init.zeros_(self.final.adaLN_modulation[-1].bias)
 
     # memory -----------------------------------------------------------------------------------------
-    def memory(self, c: Tensor, context: Tensor | None = None, future: Tensor | None = None) -> Tensor:
+    def condition_memory(self, c: Tensor) -> Tensor:
+        """The memory's condition tokens (B, Nc, dim) from condition tokens c (B, Nc, cond_dim)."""
+        return self.cond_in(c) + self.source[self.SOURCE_CONDITION]
+
+    def memory(
+        self,
+        c: Tensor | Conditions,
+        context: Tensor | None = None,
+        future: Tensor | None = None,
+    ) -> Tensor:
         """Cross-attention memory from condition tokens c (B, Nc, cond_dim) and exactly one latent source.
 
+        c may be the ``Conditions`` of those tokens, whose condition memory is then reused.
         context: z (B, Nz, latent_dim) -> memory (B, Nc + Nz, dim).
         future: z_fut (B, F, Nz, latent_dim) or per mode (B, M, F, Nz, latent_dim)
         -> memory (B, Nc + F*Nz, dim) or (B, M, Nc + F*Nz, dim).
         """
         if (context is None) == (future is None):
             raise ValueError("give the denoiser memory either the context latents or the future latents")
-        cond = self.cond_in(c) + self.source[self.SOURCE_CONDITION]  # (B, Nc, dim)
+        cond = c.memory if isinstance(c, Conditions) else self.condition_memory(c)  # (B, Nc, dim)
         if context is not None:
             lat = self.latent_in(context) + self.slot + self.source[self.SOURCE_CONTEXT]
             return self.memory_norm(torch.cat((cond, lat), dim=1))
@@ -178,6 +211,26 @@ class ActionDenoiser(nn.Module):
         """adaLN conditioning vector (B, dim) from timesteps t (B,) and condition tokens c (B, Nc, D)."""
         return self.t_embed(t) + self.cond_vec(c.flatten(1))
 
+    def modulation(self, t: Tensor, c: Tensor, cond_vec: Tensor | None = None) -> Modulation:
+        """Every layer's adaLN modulation at timesteps t (B,) for condition tokens c (B, Nc, D);
+        cond_vec: ``cond_vec(c)`` when already computed."""
+        vec = self.cond_vec(c.flatten(1)) if cond_vec is None else cond_vec
+        cond = self.t_embed(t) + vec
+        return Modulation(tuple(block.modulation(cond) for block in self.blocks), self.final.modulation(cond))
+
+    def role_tokens(self, role: int, hypothesis: Tensor | None) -> Tensor:
+        """What each action token adds to its noisy pose (B or 1, M, H, dim): pose-time and mode
+        embeddings, the role's query and, in refinement, the embedding of the hypothesis (B, M, H, 3)."""
+        x = self.pose_pos + self.mode_embed
+        if role == PROPOSAL:
+            return x + self.q_prop
+        if not self.refinement:
+            raise ValueError("this denoiser was built without refinement roles")
+        if hypothesis is None:
+            raise ValueError("refinement needs the previous action hypothesis")
+        query = self.q_ref[min(role, self.q_ref.shape[0] - 1)]
+        return x + query + self.hypothesis_in(hypothesis.to(query.dtype))  # the weights' dtype
+
     # denoising --------------------------------------------------------------------------------------
     def forward(
         self,
@@ -187,31 +240,49 @@ class ActionDenoiser(nn.Module):
         memory_kv: list[tuple[Tensor, Tensor]],
         role: int = PROPOSAL,
         hypothesis: Tensor | None = None,
+        *,
+        modulation: Modulation | None = None,
+        tokens: Tensor | None = None,
     ) -> Tensor:
         """x_t (B, M, H, 3) noisy normalised trajectories, t (B,) timesteps, c (B, Nc, cond_dim).
 
         role: PROPOSAL or refinement round r >= 0; hypothesis (B, M, H, 3) is a_r, required in refinement.
         Round r reads query q_ref[min(r, R - 1)]: rounds beyond the trained ones repeat the last.
+        modulation (of t and c) and tokens (``role_tokens`` of role and hypothesis) may be given when
+        already computed; they are then not recomputed from t, c, role and hypothesis.
         Returns the action states (B, M, H, dim).
         """
         b, m, h, _ = x_t.shape
         if (m, h) != (self.modes, self.poses):
             raise ValueError(f"denoiser expects (B, {self.modes}, {self.poses}, 3), got {tuple(x_t.shape)}")
-        x = self.traj_in(x_t) + self.pose_pos + self.mode_embed  # (B, M, H, dim)
-        if role == PROPOSAL:
-            x = x + self.q_prop
-        else:
-            if not self.refinement:
-                raise ValueError("this denoiser was built without refinement roles")
-            if hypothesis is None:
-                raise ValueError("refinement needs the previous action hypothesis")
-            x = (
-                x
-                + self.q_ref[min(role, self.q_ref.shape[0] - 1)]
-                + self.hypothesis_in(hypothesis.to(x.dtype))
-            )
-        cond = self.conditioning(t, c)  # (B, dim)
-        x = x.flatten(1, 2)  # (B, M*H, dim)
-        for block, kv in zip(self.blocks, memory_kv, strict=True):
-            x = block(x, cond, kv, m)
-        return self.final(x, cond).unflatten(1, (m, h))
+        x = self.traj_in(x_t) + (self.role_tokens(role, hypothesis) if tokens is None else tokens)
+        mod = self.modulation(t, c) if modulation is None else modulation
+        x = x.flatten(1, 2)  # (B, M*H, dim), from (B, M, H, dim)
+        for block, block_mod, kv in zip(self.blocks, mod.blocks, memory_kv, strict=True):
+            x = block(x, block_mod, kv, m)
+        return self.final(x, mod.final).unflatten(1, (m, h))
+
+
+@dataclass
+class Conditions:
+    """What every solve for one set of condition tokens c shares (the proposal and every round of one
+    interaction): the memory's condition tokens, ``cond_vec(c)`` and each timestep's adaLN modulation,
+    computed at its first use. Built for one denoiser (and one autocast setting)."""
+
+    denoiser: ActionDenoiser
+    c: Tensor  # (B, Nc, cond_dim)
+    memory: Tensor = field(init=False)  # (B, Nc, dim)
+    vector: Tensor = field(init=False)  # (B, dim)
+    _modulations: dict[int, Modulation] = field(init=False, default_factory=dict)
+
+    def __post_init__(self) -> None:
+        self.memory = self.denoiser.condition_memory(self.c)
+        self.vector = self.denoiser.cond_vec(self.c.flatten(1))
+
+    def modulation(self, t: Tensor) -> Modulation:
+        """The modulation at the integer timestep t (a scalar tensor), for every sample."""
+        key = int(t)
+        if key not in self._modulations:
+            ts = t.to(self.c.device).expand(self.c.shape[0])
+            self._modulations[key] = self.denoiser.modulation(ts, self.c, self.vector)
+        return self._modulations[key]

@@ -85,9 +85,19 @@ def test_eval_reports_model_and_baselines(trained, tmp_path, protocol, metric):
         assert np.isfinite(row[metric]), name
     assert rows["DAWN (K=1, T_w=2 s)"]["Lat. (ms)"] > 0
     assert (tmp_path / "r.md").read_text().count("\n| ") == 5  # header + 4 methods
+    assert report["meta"]["solver_steps"] == {"proposal": 3, "refinement": 3}  # refine_steps unset
     if protocol == "navsim":
         assert report["title"] == "PDMS (re-implementation, NAVSIM v1.1)"
         assert 0 <= rows["Constant velocity"]["PDMS"] <= 100
+
+
+def test_eval_refuses_refine_steps_for_refinements_from_the_anchors(trained, tmp_path):
+    data, run = trained
+    args = ["eval", "--checkpoint", run, "--data", data, "--protocol", "navsim", "--refine-steps", 2]
+    with one_thread():
+        result = runner.invoke(app, [str(a) for a in [*args, "--out", tmp_path / "r"]])
+    assert result.exit_code == 1 and "refine_start" in result.output, result.output
+    assert not (tmp_path / "r.json").exists()
 
 
 def test_eval_nuscenes_collision_modes_side_by_side_and_partial_futures(trained, tmp_path):

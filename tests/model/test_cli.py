@@ -132,13 +132,21 @@ def test_bench_prints_every_component_and_round(tmp_path: Path) -> None:
         "interactive round 2",
         "interactive round 3",
         "plan end to end (K=3, T_w=1.5 s)",
+        "plan end to end (K=0: the proposal)",
     ]
+    medians = {}
     for name in names:
         row = next((line for line in out.splitlines() if line.startswith(f"| {name} |")), None)
         assert row is not None, name
         median, low, runs = (cell.strip() for cell in row.split("|")[2:5])
         assert float(median) >= float(low) > 0 and runs == "2"
+        medians[name] = float(median)
     assert "interactive round 4" not in out
+    # the ratio line is the quotient of the two plan rows (both printed with two decimals)
+    ratio = re.search(r"plan at K = 3 / plan at K = 0 = ([0-9.]+)x", out)
+    assert ratio is not None, out
+    expected = medians["plan end to end (K=3, T_w=1.5 s)"] / medians["plan end to end (K=0: the proposal)"]
+    assert float(ratio.group(1)) == pytest.approx(expected, rel=0.02, abs=0.01)
     assert re.search(r"weights .*w\.safetensors", out)
 
 

@@ -115,10 +115,10 @@ def test_untrained_dit_block_is_the_identity() -> None:
     x = torch.randn(2, 12, 32)
     cond = torch.randn(2, 32)
     kv = block.cross.project_context(torch.randn(2, 7, 32))
-    assert torch.equal(block(x, cond, kv, modes=3), x)
+    assert torch.equal(block(x, block.modulation(cond), kv, modes=3), x)
     with torch.no_grad():  # the same block with open gates is not the identity: the check can fail
         block.adaLN_modulation[-1].bias.normal_()
-    assert not torch.allclose(block(x, cond, kv, modes=3), x)
+    assert not torch.allclose(block(x, block.modulation(cond), kv, modes=3), x)
 
 
 def test_untrained_planner_predicts_the_mean_trajectory() -> None:
