@@ -1,0 +1,102 @@
+"""Quality and latency of a trained DAWN by the solver steps of its refinements ([model.diffusion]
+refine_steps), beside the run-to-run noise of the diffusion sampling.
+
+Every setting plans the same held-out windows (encoded once) with several seeds of the solver noise; the
+seed is the only thing that varies between two runs of one setting, so the spread over seeds is the
+run-to-run noise a setting's difference has to be read against. Printed per setting: PDMS (NAVSIM
+protocol) and L2@3s (nuScenes protocol), mean, standard deviation and range over the seeds, and the median
+latency of one plan at batch 1 (clip encoding included) at the trained K and at K = 0.
+
+    python benchmarks/refine_steps.py --checkpoint RUN --data DATASET [--steps 0,1,2,3] [--seeds 0,1,2,3,4]
+
+Steps 0 is the model's own setting (refine_steps = 0: every refinement takes sample_steps).
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import statistics
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from dawn_data.dataset import Dataset
+from dawn_model.evaluate import encode_windows, eval_windows, load_dawn, plan_latency_ms, plan_windows, score
+
+METRICS = {"navsim": "PDMS", "nuscenes": "uniad/L2@3s"}  # L2@3s: the error of the 3.0 s pose (m)
+
+
+def spread(values: list[float]) -> str:
+    sd = statistics.stdev(values) if len(values) > 1 else 0.0
+    return f"{statistics.mean(values):7.3f} ± {sd:5.3f} [{min(values):7.3f}, {max(values):7.3f}]"
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--checkpoint", type=Path, required=True, help="stage-4 run or checkpoint")
+    ap.add_argument("--data", type=Path, required=True, help="unified dataset with its window index")
+    ap.add_argument("--split", default="val,test")
+    ap.add_argument("--steps", default="0,1,2,3", help="refine_steps values (0: sample_steps)")
+    ap.add_argument("--seeds", default="0,1,2,3,4", help="seeds of the solver noise")
+    ap.add_argument("--latency-repeats", type=int, default=15)
+    ap.add_argument("--threads", type=int, default=0, help="torch threads (0: torch's default)")
+    args = ap.parse_args()
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    steps = [int(s) for s in args.steps.split(",")]
+    seeds = [int(s) for s in args.seeds.split(",")]
+    splits = [s.strip() for s in args.split.split(",") if s.strip()]
+    model, path = load_dawn(args.checkpoint, torch.device("cpu"))
+    rounds = model.cfg.interaction.rounds
+    print(
+        f"checkpoint {path}: sample_steps {model.cfg.diffusion.sample_steps}, K = {rounds}; "
+        f"torch threads {torch.get_num_threads()}, load {os.getloadavg()[0]:.1f}"
+    )
+    ds = Dataset(args.data)
+    data = {
+        protocol: eval_windows(ds, model, splits, partial_futures=protocol == "nuscenes")
+        for protocol in METRICS
+    }
+    encoded = {protocol: encode_windows(model, windows) for protocol, windows in data.items()}
+    print(", ".join(f"{p}: {len(w)} windows" for p, w in data.items()))
+    values: dict[int, dict[str, list[float]]] = {}
+    for s in steps:
+        model.set_refine_steps(s)
+        values[s] = {}
+        for protocol, metric in METRICS.items():
+            z, c = encoded[protocol]
+            runs = []
+            for seed in seeds:
+                plan = plan_windows(model, z, c, seed=seed).trajectory
+                runs.append(float(score(protocol, {"DAWN": plan}, data[protocol].scenes)["DAWN"][metric]))
+            values[s][metric] = runs
+        lat = data["navsim"]
+        values[s]["K"] = [plan_latency_ms(model, lat, repeats=args.latency_repeats)]
+        values[s]["K=0"] = [plan_latency_ms(model, lat, repeats=args.latency_repeats, rounds=0)]
+        label = f"{s}" if s else f"0 ({model.cfg.diffusion.sample_steps})"
+        pdms, l2 = spread(values[s]["PDMS"]), spread(values[s]["uniad/L2@3s"])
+        print(
+            f"refine_steps {label:>5}: PDMS {pdms}  L2@3s {l2}  "
+            f"plan K={rounds} {values[s]['K'][0]:6.1f} ms, K=0 {values[s]['K=0'][0]:6.1f} ms "
+            f"({values[s]['K'][0] / values[s]['K=0'][0]:.2f}x)",
+            flush=True,
+        )
+    base = steps[0]
+    print(f"difference of the means from refine_steps {base}, against the seed-to-seed spread of {base}:")
+    for s in steps[1:]:
+        cells = []
+        for metric in METRICS.values():
+            diff = statistics.mean(values[s][metric]) - statistics.mean(values[base][metric])
+            paired = np.subtract(values[s][metric], values[base][metric])  # same seed, same proposal
+            noise = max(values[base][metric]) - min(values[base][metric])
+            cells.append(
+                f"{metric} {diff:+.3f} (paired per seed {paired.mean():+.3f} ± {paired.std(ddof=1):.3f}; "
+                f"range of {base}: {noise:.3f})"
+            )
+        print(f"  refine_steps {s}: " + "; ".join(cells))
+
+
+if __name__ == "__main__":
+    main()
