@@ -509,6 +509,17 @@ def visualize(
     ),
     windows_count: int = typer.Option(8, "--windows", min=1, help="Number of windows to draw."),
     split: str = typer.Option("val,test", "--split", help="Splits to draw windows from (comma-separated)."),
+    window: Optional[list[str]] = typer.Option(
+        None,
+        "--window",
+        help="Draw this window (LOG_ID/ANCHOR; repeat for several) instead of evenly spaced ones.",
+    ),
+    family: Optional[str] = typer.Option(
+        None,
+        "--family",
+        help="Draw only windows of this scenario family (the anchor frame's scenario: light, pedestrian, "
+        "stopped, cutin, bend, straight).",
+    ),
     protocol: Protocol = typer.Option("navsim", "--protocol", help="Metric of the rounds plot."),
     rounds_plot: bool = typer.Option(
         True, "--rounds-plot/--no-rounds-plot", help="Also plot the metric vs K."
@@ -529,13 +540,16 @@ def visualize(
         raise typer.BadParameter("give --out FOLDER, --rrd FILE.rrd, or both")
     model, _ = load_dawn(checkpoint, _device(device))
     ds = Dataset(data)
-    few = eval_windows(ds, model, _splits(split), limit=windows_count, with_train=False)
+    count = max(windows_count, len(window or []))
+    few = eval_windows(
+        ds, model, _splits(split), limit=count, with_train=False, window_ids=window, family=family
+    )
     z, c = encode_windows(model, few)
     paths = []
     if rrd is not None:
         paths.append(write_rounds_rrd(few, model, z, c, rrd, seed=seed))
     if out is not None:
-        paths += write_window_panels(few, plan_windows(model, z, c, seed=seed), out, windows_count)
+        paths += write_window_panels(few, plan_windows(model, z, c, seed=seed), out, count)
     if rounds_plot and out is not None:
         scored = eval_windows(ds, model, _splits(split), limit=limit, with_train=False)
         ab = Ablation(model, scored, protocol, seed)

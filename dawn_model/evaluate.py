@@ -105,8 +105,13 @@ def eval_windows(
     limit: int | None = None,
     with_train: bool = True,
     partial_futures: bool = False,
+    window_ids: Sequence[str] | None = None,
+    family: str | None = None,
 ) -> EvalWindows:
     """Windows of `splits` (every `len // limit`-th one when limited), their scenes and conditions.
+
+    window_ids: only these windows (LOG_ID/ANCHOR), in this order; family: only the windows whose
+    anchor frame's `scenario` is this family. Both are applied before `limit`.
 
     partial_futures: also the windows whose log ends before their future does (the nuScenes
     protocol decides what to do with them); their scenes have NaN future poses past the log's end
@@ -123,6 +128,10 @@ def eval_windows(
         raise DawnDataError(
             dataset.root, f"no windows in splits {list(splits)} (has {windows['split'].unique().to_list()})"
         )
+    if window_ids is not None:
+        held_out = _select_windows(dataset, held_out, list(window_ids), splits)
+    if family is not None:
+        held_out = _family_windows(dataset, held_out, family)
     if limit is not None and held_out.height > limit:
         picks = np.linspace(0, held_out.height - 1, limit).round().astype(int)
         held_out = held_out[picks.tolist()]
@@ -142,6 +151,31 @@ def eval_windows(
     if with_train:
         train = load_scenes(dataset, split="train", history=history, future=future, stride=stride)
     return EvalWindows(dataset, held_out, scenes, targets.ego_status, targets.command, train)
+
+
+def _select_windows(
+    dataset: Dataset, held_out: pl.DataFrame, window_ids: list[str], splits: Sequence[str]
+) -> pl.DataFrame:
+    missing = sorted(set(window_ids) - set(held_out["window_id"].to_list()))
+    if missing:
+        raise DawnDataError(dataset.root / "index", f"no window {missing[0]!r} in splits {list(splits)}")
+    order = pl.DataFrame({"window_id": window_ids, "_order": list(range(len(window_ids)))})
+    return held_out.join(order, on="window_id").sort("_order").drop("_order")
+
+
+def _family_windows(dataset: Dataset, held_out: pl.DataFrame, family: str) -> pl.DataFrame:
+    frames = dataset.scan_frames()
+    if "scenario" not in frames.collect_schema().names():
+        raise DawnDataError(dataset.root / "frames", "the frames table has no scenario column")
+    anchors = (
+        frames.select("log_id", pl.col("frame_index").alias("anchor_frame"), "scenario")
+        .filter(pl.col("scenario") == family)
+        .collect()
+    )
+    chosen = held_out.join(anchors, on=["log_id", "anchor_frame"]).drop("scenario")
+    if chosen.height == 0:
+        raise DawnDataError(dataset.root / "frames", f"no held-out window of scenario family {family!r}")
+    return chosen.sort("log_id", "anchor_frame")
 
 
 @torch.no_grad()

@@ -285,3 +285,18 @@ def test_visualize_and_plan(trained, tmp_path):
             ],
         )
     assert result.exit_code == 1 and "bad.json" in result.output
+
+
+def test_visualize_draws_the_windows_asked_for(trained, tmp_path):
+    data, run = trained
+    asked = ["scene-0103/00005", "scene-0103/00003"]
+    args = ["visualize", "--checkpoint", run, "--data", data, "--out", tmp_path, "--no-rounds-plot"]
+    invoke(*args, "--split", "val", *[a for w in asked for a in ("--window", w)])
+    drawn = sorted(p.name for p in tmp_path.glob("window-*.png"))
+    assert drawn == sorted(f"window-{w.replace('/', '-')}.png" for w in asked)
+    with one_thread():
+        train_window = ("--window", "scene-0061/00003", "--split", "val")
+        missing = runner.invoke(app, [str(a) for a in (*args, *train_window)])
+        plain = runner.invoke(app, [str(a) for a in (*args, "--family", "light")])
+    assert missing.exit_code == 1 and "scene-0061/00003" in missing.output  # a train window, not in val
+    assert plain.exit_code == 1 and "light" in plain.output  # nuScenes frames hold no scenario family

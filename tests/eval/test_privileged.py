@@ -140,3 +140,24 @@ def test_the_eval_report_sections_per_family_and_the_gap_note():
     assert light["Privileged MLP"][L2_3S] == pytest.approx(1.0) and light["Ego-status MLP"]["windows"] == 2.0
     assert light["Ego-status MLP"]["uniad/L2@3s"] == pytest.approx(2.0)
     assert "light 50 %" in note and "stopped 50 %" in note
+
+
+def test_family_selection_keeps_only_that_familys_anchors(tmp_path):
+    from dawn_data.convert import ConvertOptions, convert
+    from dawn_data.dataset import Dataset
+    from dawn_data.synth import get_writer
+    from dawn_data.windows import build_index, find_windows
+    from dawn_model.evaluate import _family_windows
+
+    get_writer("navsim")(tmp_path / "src", logs=2, seconds=16.0, seed=0, scenarios="light")
+    convert("navsim", tmp_path / "src", tmp_path / "ds", options=ConvertOptions(width=64, height=32))
+    ds = Dataset(tmp_path / "ds")
+    build_index(ds, 4, 12, 1)
+    windows, _ = find_windows(ds, 4, 12)
+    light = _family_windows(ds, windows, "light")
+    frames = ds.scan_frames().select("log_id", "frame_index", "scenario").collect()
+    family = {(r["log_id"], r["frame_index"]): r["scenario"] for r in frames.iter_rows(named=True)}
+    anchors = list(zip(windows["log_id"].to_list(), windows["anchor_frame"].to_list()))
+    expected = [a for a in anchors if family[a] == "light"]
+    assert 0 < len(expected) < len(anchors)
+    assert list(zip(light["log_id"].to_list(), light["anchor_frame"].to_list())) == sorted(expected)
