@@ -18,9 +18,12 @@ rm -rf "$OUT"
 mkdir -p "$OUT"
 DATA="$OUT/datasets/navsim"
 
-step "synthetic corpora: NAVSIM/OpenScene ($LOGS logs x ${SECONDS_PER_LOG} s) and nuScenes (4 logs)"
-dawn-data synth navsim --out "$OUT/raw/navsim" --logs "$LOGS" --seconds "$SECONDS_PER_LOG" --seed 0
-dawn-data synth nuscenes --out "$OUT/raw/nuscenes" --logs 4 --seconds "$SECONDS_PER_LOG" --seed 1
+# the scenario world: signalised stop lines, zebra crossings, hazard-light stopped cars and cut-ins, whose
+# outcome only the camera shows (plain logs in between); DEMO_SCENARIOS= gives the plain world
+SCENARIOS=${DEMO_SCENARIOS-all}
+step "synthetic corpora: NAVSIM/OpenScene ($LOGS logs x ${SECONDS_PER_LOG} s) and nuScenes (4 logs), scenarios: ${SCENARIOS:-none}"
+dawn-data synth navsim --out "$OUT/raw/navsim" --logs "$LOGS" --seconds "$SECONDS_PER_LOG" --seed 0 --scenarios "$SCENARIOS"
+dawn-data synth nuscenes --out "$OUT/raw/nuscenes" --logs 4 --seconds "$SECONDS_PER_LOG" --seed 1 --scenarios "$SCENARIOS"
 
 step "convert both to the unified dataset (2 Hz, 256x128 video for the CPU-sized model)"
 dawn-data convert navsim --src "$OUT/raw/navsim" --out "$DATA" --size 256x128 --workers "$WORKERS"
@@ -51,12 +54,40 @@ step "stage 4: joint world-action training"
 dawn-model train --stage 4 --pipeline "$PIPELINE" --data "$DATA" --cache "$CACHE/resampler" --init "$RUNS/stage3" --out "$RUNS/stage4" --workers 0
 for s in 1 2 3 4; do dawn-model plot-run "$RUNS/stage$s" --out "$OUT/loss-stage$s.png"; done
 
-step "evaluation on the held-out logs beside constant velocity and the ego-status MLP"
+step "evaluation on the held-out logs beside constant velocity, the ego-status MLP and the privileged MLP, overall and per scenario family"
 dawn-model eval --checkpoint "$RUNS/stage4" --data "$DATA" --protocol navsim --out "$OUT/report-navsim"
 dawn-model eval --checkpoint "$RUNS/stage4" --data "$DATA" --protocol nuscenes --collision geometric,uniad --out "$OUT/report-nuscenes"
 
 step "ablations (rounds, rollout horizon, coupling) and pictures"
 dawn-model ablate --checkpoint "$RUNS/stage4" --data "$DATA" --protocol navsim --out "$OUT/ablation" --limit 32
 dawn-model visualize --checkpoint "$RUNS/stage4" --data "$DATA" --out "$OUT/pictures" --windows 6 --no-rounds-plot
+# a held-out window approaching a red light: the fastest ego among the light windows whose anchor shows red
+red=$(python - "$DATA" <<'EOF'
+import sys
+
+import polars as pl
+
+from dawn_data.dataset import Dataset
+from dawn_data.windows import find_windows
+
+ds = Dataset(sys.argv[1])
+windows, _ = find_windows(ds, 4, 12)
+frames = ds.scan_frames().select(
+    "log_id", pl.col("frame_index").alias("anchor_frame"), "scenario", "ego_vx", "traffic_lights"
+).collect()
+shows_red = pl.col("traffic_lights").list.eval(pl.element().struct.field("red")).list.any()
+red = (
+    windows.filter(pl.col("split") == "test")
+    .join(frames, on=["log_id", "anchor_frame"])
+    .filter((pl.col("scenario") == "light") & shows_red)
+    .sort("ego_vx", descending=True)
+)
+print(red["window_id"][0] if red.height else "")
+EOF
+)
+if [ -n "$red" ]; then
+  dawn-model visualize --checkpoint "$RUNS/stage4" --data "$DATA" --out "$OUT/pictures/red-light" \
+    --split test --window "$red" --no-rounds-plot
+fi
 cat "$OUT/report-navsim.md" "$OUT/report-nuscenes.md" "$OUT/ablation/ablation.md" > "$OUT/report.md"
 step "done: $OUT/report.md, $OUT/pictures/, $OUT/ablation/rounds.png"
