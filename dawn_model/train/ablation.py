@@ -366,11 +366,23 @@ def _cost(cfg) -> float:
 
 def _quiet_worker(threads: int) -> None:
     import os
+    import threading
 
     os.environ["TQDM_DISABLE"] = "1"  # the parent reports progress; bars of parallel runs would interleave
+    # a pool worker blocks on its queue and outlives a parent that was killed (SIGTERM, SIGKILL): it
+    # would go on training into folders a rerun also writes; the variant's checkpoints let a rerun resume
+    threading.Thread(target=_exit_with_parent, args=(os.getppid(),), daemon=True).start()
     import torch
 
     torch.set_num_threads(threads)
+
+
+def _exit_with_parent(parent: int, every_s: float = 1.0) -> None:
+    import os
+
+    while os.getppid() == parent:
+        time.sleep(every_s)
+    os._exit(1)
 
 
 def _train_job(pipeline: dict, out: Path, cache: Path, init: Path, device: str | None) -> dict[str, Any]:
