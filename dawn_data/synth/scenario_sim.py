@@ -13,6 +13,7 @@ import math
 
 import numpy as np
 
+from dawn_data.geometry import causal_derivative
 from dawn_data.synth.scenarios import (
     CROSSING_WIDTH,
     FAMILY_RANGE_M,
@@ -212,11 +213,12 @@ class ScenarioRunner:
         for k, car in enumerate(self.plan.cutins):
             s, d = self.cut_s[k], self.cut_d[k]
             xy = road.point(s, d)
-            ds = np.gradient(s, self.dt)
-            dd = np.gradient(d, self.dt)
+            # rates from the past only (the first fine step, parked, has none): the heading at t must
+            # not turn towards the lane before the car moves
+            t_fine = (np.arange(len(s)) - self.sub) * self.dt
+            ds, dd = np.nan_to_num(causal_derivative(t_fine, np.stack([s, d], -1))).T
             yaw = road.heading_at(s) + np.arctan2(dd, np.maximum(ds, 1e-3))
             states = states_from(np.concatenate([xy, yaw[:, None]], -1))
-            t_fine = (np.arange(len(s)) - self.sub) * self.dt
             merged = t_fine >= self.cut_state[k]["t_go"] + car.lateral_s
             indicating = np.isfinite(self.cut_trigger[k]) & (t_fine >= self.cut_trigger[k]) & ~merged
             if np.isfinite(self.cut_state[k]["t_cancel"]):  # the ego went by first: it gives up

@@ -4,6 +4,7 @@ default (the plain world is bit-for-bit what it was), and every format writes an
 from __future__ import annotations
 
 import hashlib
+import math
 from pathlib import Path
 
 import numpy as np
@@ -150,6 +151,22 @@ def test_a_parked_car_pulls_out_and_the_ego_follows_it():
             gap = np.hypot(*(car.states[:, :2] - log.ego[:, :2]).T)
             assert gap.min() > (EGO_LENGTH + car.length) / 2
     assert seen >= 2
+
+
+def test_a_cut_in_car_keeps_the_road_heading_until_it_moves():
+    """Its heading comes from its past motion only: before its first move it points along the road,
+    however soon after a sample it pulls out (a central difference would turn it one step early)."""
+    checked = 0
+    for log in _logs("cutin"):
+        car = next(t for t in log.tracks if t.role == "cutin")
+        moved = np.flatnonzero(np.hypot(*(car.states[:, :2] - car.states[0, :2]).T) > 1e-9)
+        still = moved[0] if len(moved) else log.n
+        s, _ = log.road.project(car.states[0, :2])
+        along = math.remainder(car.states[0, 2] - float(log.road.heading_at(s)), 2 * math.pi)
+        assert along == pytest.approx(0.0, abs=1e-3)  # parked along the road
+        assert np.abs(car.states[:still, 2] - car.states[0, 2]).max() < 1e-8  # and so until it moves
+        checked += still
+    assert checked > 0
 
 
 def test_every_step_has_a_family():
