@@ -86,23 +86,17 @@ def main() -> None:
     print("| family | windows | constant velocity | ego-status MLP | privileged MLP | gap |")
     print("|---|---:|---:|---:|---:|---:|")
     groups = {**family_groups(test), "overall": list(range(len(test)))}
+    gaps = {}
     for family, idx in groups.items():
         part = [test[i] for i in idx]
         row = {name: l2_at(p[idx], part) for name, p in plans.items()}
-        gap = 1.0 - row["privileged MLP"] / row["ego-status MLP"]
+        gaps[family] = 1.0 - row["privileged MLP"] / row["ego-status MLP"]
         mark = " (target >= 30 %)" if family in GAP_FAMILIES else ""
         print(
             f"| {family} | {len(idx)} | {row['constant velocity']:.2f} | {row['ego-status MLP']:.2f} | "
-            f"{row['privileged MLP']:.2f} | {100 * gap:.0f} %{mark} |"
+            f"{row['privileged MLP']:.2f} | {100 * gaps[family]:.0f} %{mark} |"
         )
-    ok = all(
-        1.0
-        - l2_at(plans["privileged MLP"][groups[f]], [test[i] for i in groups[f]])
-        / l2_at(plans["ego-status MLP"][groups[f]], [test[i] for i in groups[f]])
-        >= 0.30
-        for f in GAP_FAMILIES
-        if f in groups
-    )
+    ok = all(gaps[f] >= 0.30 for f in GAP_FAMILIES if f in gaps)
     print()
     print(f"target (gap >= 30 % on {', '.join(GAP_FAMILIES)}): {'met' if ok else 'missed'}")
 

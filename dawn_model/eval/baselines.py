@@ -90,10 +90,12 @@ class _MLP(nn.Module):
 class EgoStatusMLP:
     """Ego-status MLP planner: `fit` on training scenes, `predict` poses, `save` / `load`."""
 
+    extra_inputs = 0  # inputs a subclass's `_inputs` appends after the ego-status features
+
     def __init__(self, num_poses: int, history: int = 4, hidden: int = 256, seed: int = 0) -> None:
         self.num_poses, self.history, self.hidden, self.seed = num_poses, history, hidden, seed
         torch.manual_seed(seed)
-        self.model = _MLP(9 + 3 * (history - 1), 3 * num_poses, hidden)
+        self.model = _MLP(9 + 3 * (history - 1) + self.extra_inputs, 3 * num_poses, hidden)
 
     def _inputs(self, scenes: Sequence[Scene] | SceneBatch) -> tuple[SceneBatch, torch.Tensor]:
         batch = scenes if isinstance(scenes, SceneBatch) else stack_scenes(scenes)

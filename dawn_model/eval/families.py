@@ -13,6 +13,7 @@ from collections.abc import Callable, Mapping, Sequence
 import numpy as np
 
 from dawn_data.synth.scenarios import WINDOW_FAMILIES
+from dawn_model.eval.nuscenes_metrics import l2_errors
 from dawn_model.eval.scenes import Scene
 
 GAP_FAMILIES = ("light", "pedestrian", "stopped")  # where the image must tell what comes next
@@ -36,7 +37,7 @@ def l2_at(pred: np.ndarray, scenes: Sequence[Scene], seconds: float = 3.0) -> fl
         return float("nan")
     k = int(round(seconds / scenes[0].dt)) - 1
     gt = np.array([s.future[k, :2] if len(s.future) > k else (np.nan, np.nan) for s in scenes])
-    err = np.hypot(*(np.asarray(pred)[:, k, :2] - gt).T)
+    err = l2_errors(np.asarray(pred)[:, k], gt)
     return float(np.nanmean(err)) if np.isfinite(err).any() else float("nan")
 
 

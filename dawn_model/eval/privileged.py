@@ -30,7 +30,7 @@ import shapely
 import torch
 
 from dawn_data.anchor_frame import BOX_VX, BOX_VY, BOX_X, BOX_Y
-from dawn_model.eval.baselines import _MLP, EgoStatusMLP, ego_status_features
+from dawn_model.eval.baselines import EgoStatusMLP, ego_status_features
 from dawn_model.eval.scenes import Scene, SceneBatch, stack_scenes
 
 RANGE_M = 100.0  # farther than this ahead counts as nothing there
@@ -138,10 +138,7 @@ def scenario_states(scenes: Sequence[Scene]) -> np.ndarray:
 class PrivilegedMLP(EgoStatusMLP):
     """The ego-status MLP with the scenario state of each scene appended to its inputs."""
 
-    def __init__(self, num_poses: int, history: int = 4, hidden: int = 256, seed: int = 0) -> None:
-        super().__init__(num_poses, history, hidden, seed)
-        torch.manual_seed(seed)
-        self.model = _MLP(9 + 3 * (history - 1) + len(SCENARIO_FEATURES), 3 * num_poses, hidden)
+    extra_inputs = len(SCENARIO_FEATURES)
 
     def _input_statistics(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         n = len(SCENARIO_FEATURES)
