@@ -86,14 +86,19 @@ class Variant:
     parent: str  # shared checkpoint stage 4 starts from: "stage1", "stage2", "stage3", "stage2-<N>"
     cache: str  # latent cache stage 4 reads: "encoder", "resampler", "resampler-<N>"
 
-    def pipeline(self, base: PipelineConfig, epochs: int | None = None) -> PipelineConfig:
-        """The base pipeline with this variant's model and, if given, ``epochs`` stage-4 epochs."""
+    def pipeline(
+        self, base: PipelineConfig, epochs: int | None = None, seed: int | None = None
+    ) -> PipelineConfig:
+        """The base pipeline with this variant's model and, if given, ``epochs`` stage-4 epochs and
+        stage-4 training seed ``seed``."""
         raw = to_dict(base)
         for section, values in self.overrides.items():
             raw["model"][section].update(values)
         if epochs is not None:
             raw["stage4"]["epochs"] = epochs
             raw["stage4"]["warmup_epochs"] = min(raw["stage4"]["warmup_epochs"], epochs)
+        if seed is not None:
+            raw["stage4"]["seed"] = seed
         raw["name"] = f"{base.name}-{self.key}"
         return pipeline_from_dict(raw)
 

@@ -347,6 +347,16 @@ def _float_list(text: str, what: str) -> list[float]:
         raise typer.BadParameter(f"{what} takes a comma-separated list of numbers, got {text!r}") from None
 
 
+def _int_list(text: str, what: str) -> list[int]:
+    try:
+        values = [int(x) for x in text.split(",") if x.strip()]
+    except ValueError:
+        raise typer.BadParameter(f"{what} takes a comma-separated list of integers, got {text!r}") from None
+    if not values:
+        raise typer.BadParameter(f"{what} is empty: give at least one integer")
+    return values
+
+
 @app.command()
 @bad_input_exits_1
 def ablate(
@@ -404,6 +414,13 @@ def ablate(
     ),
     device: Optional[str] = typer.Option(None, "--device", help="cpu or cuda (default: GPU if any)."),
     seed: int = typer.Option(0, "--seed", help="Seed of the diffusion noise."),
+    train_seeds: Optional[str] = typer.Option(
+        None,
+        "--train-seeds",
+        help="With --train: stage-4 training seeds (comma-separated), each variant trained once per seed; "
+        "the tables give means and a spread table each row per seed and its paired difference from full "
+        "DAWN (default: the pipeline's [stage4] seed).",
+    ),
     collision: str = typer.Option(
         "geometric", "--collision", help="nuScenes collision mode (one of eval's)."
     ),
@@ -440,6 +457,7 @@ def ablate(
             seed=seed,
             device=device,
             jobs=jobs,
+            train_seeds=None if train_seeds is None else _int_list(train_seeds, "--train-seeds"),
         )
         runner.run()
         typer.echo((out / "ablation.md").read_text(encoding="utf-8"))
@@ -452,9 +470,15 @@ def ablate(
     from dawn_model.evaluate import eval_windows, load_dawn
     from dawn_model.visualize import plot_metric_vs_rounds
 
-    if checkpoint is None or pipeline is not None or shared is not None or epochs is not None:
+    if (
+        checkpoint is None
+        or pipeline is not None
+        or shared is not None
+        or epochs is not None
+        or train_seeds is not None
+    ):
         raise typer.BadParameter(
-            "without --train, pass --checkpoint (and none of --pipeline/--shared/--epochs)"
+            "without --train, pass --checkpoint (and none of --pipeline/--shared/--epochs/--train-seeds)"
         )
     metric_options = _nuscenes_options(protocol, collision, partial_futures, several=False)
     model, ckpt_path = load_dawn(checkpoint, _device(device))

@@ -11,6 +11,12 @@ PIPELINE=${DEMO_PIPELINE:-pipelines/demo.toml}
 # time, one thread each (these small models train faster that way than one at a time on two threads)
 EPOCHS=${ABLATE_EPOCHS:-12}
 JOBS=${ABLATE_JOBS:-2}
+# ABLATE_SEEDS=0,1,2: every variant once per stage-4 training seed (tables of means and a spread table);
+# ABLATE_TABLES=components,coupling: a subset of the tables (each seed costs about a full run's time)
+EXTRA=()
+if [ -n "${ABLATE_SEEDS:-}" ]; then EXTRA+=(--train-seeds "$ABLATE_SEEDS"); fi
+if [ -n "${ABLATE_TABLES:-}" ]; then EXTRA+=(--tables "$ABLATE_TABLES"); fi
+ABLATE_OUT=${ABLATE_OUT:-$OUT/ablation-trained}
 export OMP_NUM_THREADS=${OMP_NUM_THREADS:-1}
 if [ ! -f "$OUT/runs/stage3/final/state.json" ]; then
   echo "==> $OUT has no stage-3 run: running the demo first"
@@ -18,5 +24,5 @@ if [ ! -f "$OUT/runs/stage3/final/state.json" ]; then
 fi
 START=$(date +%s)
 dawn-model ablate --train --pipeline "$PIPELINE" --data "$OUT/datasets/navsim" --shared "$OUT" \
-  --out "$OUT/ablation-trained" --epochs "$EPOCHS" --jobs "$JOBS"
-echo "==> trained ablations done in $(( $(date +%s) - START )) s: $OUT/ablation-trained/ablation.md"
+  --out "$ABLATE_OUT" --epochs "$EPOCHS" --jobs "$JOBS" "${EXTRA[@]}"
+echo "==> trained ablations done in $(( $(date +%s) - START )) s: $ABLATE_OUT/ablation.md"

@@ -14,21 +14,31 @@ every variant), and is scored on the same held-out windows with the same solver 
 (``OUT/scores/KEY.json``). Everything is resumable: a finished run or score is kept, an interrupted one
 continues. The tables, the controls (constant velocity, ego-status MLP on the same windows) and each
 variant's training and scoring time go to ``OUT/ablation.md`` and ``OUT/ablation.json``.
+
+Training-seed noise: with ``train_seeds`` (``--train-seeds 0,1,2``) every variant is trained once per
+stage-4 seed (the pipeline's own seed into ``OUT/variants/KEY``, seed S otherwise into
+``OUT/variants/KEY-seedS``; the shared stages 1-3 stay one). The tables then hold each metric's mean over
+the seeds, and a spread table gives every variant's headline metric per seed, its standard deviation and
+its difference from full DAWN trained with the same seed: what a difference between two rows must exceed
+before it says more than the seed.
 """
 
 from __future__ import annotations
 
 import hashlib
 import json
+import statistics
 import sys
 import time
 from collections.abc import Sequence
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 from dawn_data.dataset import Dataset
 from dawn_data.errors import DawnDataError
 from dawn_model.ablate import (
+    COMPONENTS,
     DEFINITIONS,
     TABLES,
     Variant,
@@ -60,6 +70,67 @@ def _read_json(path: Path) -> dict | None:
         return None
 
 
+@dataclass(frozen=True)
+class _Run:
+    """One trained model: a variant with one stage-4 training seed."""
+
+    variant: Variant
+    seed: int
+
+
+def mean_scores(by_seed: Sequence[dict[str, dict[str, float]]]) -> dict[str, dict[str, float]]:
+    """{variant key: {metric: mean over the seeds}} from one {key: {metric: value}} per seed."""
+    first = by_seed[0]
+    return {
+        key: {m: statistics.fmean(scores[key][m] for scores in by_seed) for m in row}
+        for key, row in first.items()
+    }
+
+
+def seed_spread(
+    by_seed: dict[int, dict[str, dict[str, float]]],
+    variants: dict[str, Variant],
+    reference: str | None,
+    metric: str,
+) -> dict[str, dict[str, Any]]:
+    """Per variant: ``metric`` per seed, mean, sample standard deviation and, when full DAWN (key
+    ``reference``) is trained too, the per-seed difference from it (same seed) with its mean and sd."""
+    out: dict[str, dict[str, Any]] = {}
+    seeds = list(by_seed)
+    for key in variants:
+        values = [by_seed[s][key][metric] for s in seeds]
+        row: dict[str, Any] = {
+            "per_seed": values,
+            "mean": statistics.fmean(values),
+            "sd": statistics.stdev(values) if len(values) > 1 else 0.0,
+        }
+        if reference is not None and key != reference:
+            diff = [by_seed[s][key][metric] - by_seed[s][reference][metric] for s in seeds]
+            row["vs_dawn"] = diff
+            row["vs_dawn_mean"] = statistics.fmean(diff)
+            row["vs_dawn_sd"] = statistics.stdev(diff) if len(diff) > 1 else 0.0
+        out[key] = row
+    return out
+
+
+def markdown_spread(spread: dict[str, dict[str, Any]], seeds: Sequence[int], metric: str) -> str:
+    """The training-seed spread table: one row per variant."""
+    head = " | ".join(f"seed {s}" for s in seeds)
+    lines = [
+        "### Training-seed spread\n",
+        f"{metric} of each variant trained with each stage-4 seed; sd: sample standard deviation over the "
+        "seeds; vs DAWN: the variant minus full DAWN trained with the same seed (mean +- sd of the paired "
+        "differences), the row's direction with the seed held fixed.\n",
+        f"| variant | {head} | mean | sd | vs DAWN |",
+        "|---|" + "---:|" * (len(seeds) + 3),
+    ]
+    for key, row in spread.items():
+        cells = [f"{v:.1f}" for v in row["per_seed"]] + [f"{row['mean']:.1f}", f"{row['sd']:.1f}"]
+        versus = f"{row['vs_dawn_mean']:+.1f} +- {row['vs_dawn_sd']:.1f}" if "vs_dawn" in row else "-"
+        lines.append(f"| {key} | " + " | ".join(cells) + f" | {versus} |")
+    return "\n".join(lines) + "\n"
+
+
 class TrainedAblation:
     def __init__(
         self,
@@ -78,6 +149,7 @@ class TrainedAblation:
         seed: int = 0,
         device: str | None = None,
         jobs: int = 1,
+        train_seeds: Sequence[int] | None = None,
     ) -> None:
         self.base, self.data, self.out = pipeline, Path(data), Path(out)
         self.jobs = max(1, jobs)
@@ -86,6 +158,11 @@ class TrainedAblation:
         self.limit, self.seed, self.device = limit, seed, device
         self.tables = trained_tables(pipeline.model, tables, rounds, horizons, tokens)
         self.variants = unique_variants(self.tables)
+        seeds = [pipeline.stage4.seed] if train_seeds is None else list(dict.fromkeys(train_seeds))
+        if not seeds:
+            raise ValueError("train_seeds is empty: give at least one stage-4 training seed")
+        self.train_seeds = seeds
+        self.runs = [_Run(v, s) for s in seeds for v in self.variants.values()]
         self.timing: dict[str, dict[str, float]] = {}
         self._ready: dict[str, Path] = {}
 
@@ -165,18 +242,26 @@ class TrainedAblation:
         raise ValueError(f"unknown shared input {name!r}")
 
     # variants -------------------------------------------------------------------------------------------
-    def variant_dir(self, v: Variant) -> Path:
-        return self.out / "variants" / v.key
+    def run_name(self, v: Variant, seed: int | None = None) -> str:
+        """The folder (and score) name of variant v trained with stage-4 seed ``seed``: its key for the
+        pipeline's own seed, ``KEY-seedS`` for another."""
+        return v.key if seed is None or seed == self.base.stage4.seed else f"{v.key}-seed{seed}"
 
-    def train_variant(self, v: Variant) -> Path:
+    def variant_dir(self, v: Variant, seed: int | None = None) -> Path:
+        return self.out / "variants" / self.run_name(v, seed)
+
+    def _pipeline(self, run: _Run) -> PipelineConfig:
+        return run.variant.pipeline(self.base, self.epochs, run.seed)
+
+    def train_variant(self, v: Variant, seed: int | None = None) -> Path:
         parent, cache = self.ensure(v.parent), self.ensure(v.cache)
-        out = self.variant_dir(v)
-        clock = self._train(4, v.pipeline(self.base, self.epochs), out, cache=cache, init=parent)
-        self._record_training(v, clock.wall_s, clock.cpu_s)
+        out = self.variant_dir(v, seed)
+        pipeline = self._pipeline(_Run(v, self.base.stage4.seed if seed is None else seed))
+        clock = self._train(4, pipeline, out, cache=cache, init=parent)
+        self._record_training(out, clock.wall_s, clock.cpu_s)
         return out
 
-    def _record_training(self, v: Variant, wall_s: float, cpu_s: float) -> None:
-        out = self.variant_dir(v)
+    def _record_training(self, out: Path, wall_s: float, cpu_s: float) -> None:
         record = _read_json(out / "ablation-time.json") or {}
         if wall_s:
             record["train_s"] = record.get("train_s", 0.0) + wall_s
@@ -184,40 +269,47 @@ class TrainedAblation:
             _write_json(out / "ablation-time.json", record)
 
     def train_all(self) -> None:
-        """Every variant's stage 4: the shared inputs first (in this process), then the variants, ``jobs``
-        at a time in worker processes (each with its share of the cores), costliest first."""
-        variants = list(self.variants.values())
-        for v in variants:
+        """Every variant's stage 4 for every training seed: the shared inputs first (in this process),
+        then the runs, ``jobs`` at a time in worker processes (each with its share of the cores),
+        costliest first."""
+        for v in self.variants.values():
             self.ensure(v.parent), self.ensure(v.cache)
-        pending = [v for v in variants if not (self.variant_dir(v) / "final" / ckpt.STATE_FILE).exists()]
-        n = len(variants)
+        runs = self.runs
+        pending = [r for r in runs if not (self._dir(r) / "final" / ckpt.STATE_FILE).exists()]
+        n = len(runs)
         if self.jobs == 1 or len(pending) < 2:
-            for i, v in enumerate(variants, 1):
-                _log(f"==> ablation variant {i}/{n}: {v.key} ({v.description})")
-                self.train_variant(v)
+            for i, r in enumerate(runs, 1):
+                _log(f"==> ablation variant {i}/{n}: {self._name(r)} ({r.variant.description})")
+                self.train_variant(r.variant, r.seed)
             return
         import multiprocessing
         import os
         from concurrent.futures import ProcessPoolExecutor, as_completed
 
         threads = max(1, (os.cpu_count() or 1) // self.jobs)
-        pending.sort(key=lambda v: _cost(v.pipeline(self.base).model), reverse=True)
+        pending.sort(key=lambda r: _cost(r.variant.pipeline(self.base).model), reverse=True)
         _log(f"==> training {len(pending)} of {n} variants, {self.jobs} at a time ({threads} threads each)")
         context = multiprocessing.get_context("spawn")
         with ProcessPoolExecutor(
             self.jobs, mp_context=context, initializer=_quiet_worker, initargs=(threads,)
         ) as pool:
             futures = {}
-            for v in pending:
-                job = (to_dict(v.pipeline(self.base, self.epochs)), self.variant_dir(v), self.ensure(v.cache))
-                futures[pool.submit(_train_job, *job, self.ensure(v.parent), self.device)] = v
+            for r in pending:
+                job = (to_dict(self._pipeline(r)), self._dir(r), self.ensure(r.variant.cache))
+                futures[pool.submit(_train_job, *job, self.ensure(r.variant.parent), self.device)] = r
             for done, future in enumerate(as_completed(futures), 1):
-                v = futures[future]
+                r = futures[future]
                 result = future.result()
                 if "error" in result:
-                    raise DawnDataError(self.variant_dir(v), result["error"])
-                self._record_training(v, result["wall_s"], result["cpu_s"])
-                _log(f"==> variant {done}/{len(pending)} trained: {v.key} ({result['wall_s']:.0f} s)")
+                    raise DawnDataError(self._dir(r), result["error"])
+                self._record_training(self._dir(r), result["wall_s"], result["cpu_s"])
+                _log(f"==> variant {done}/{len(pending)} trained: {self._name(r)} ({result['wall_s']:.0f} s)")
+
+    def _name(self, run: _Run) -> str:
+        return self.run_name(run.variant, run.seed)
+
+    def _dir(self, run: _Run) -> Path:
+        return self.variant_dir(run.variant, run.seed)
 
     # scoring --------------------------------------------------------------------------------------------
     def _windows(self, model):
@@ -229,14 +321,16 @@ class TrainedAblation:
             self._eval_id = hashlib.sha256(ids.encode()).hexdigest()
         return self._eval
 
-    def score_variant(self, v: Variant) -> dict[str, float]:
+    def score_variant(self, v: Variant, seed: int | None = None) -> dict[str, float]:
+        """v's scores (trained with stage-4 seed ``seed``) on the held-out windows, with the solver noise
+        of ``self.seed``."""
         from dawn_model.ablate import Ablation
         from dawn_model.evaluate import load_dawn
         from dawn_model.train.loop import seed_everything
 
-        run = self.variant_dir(v)
+        run = self.variant_dir(v, seed)
         sha = ckpt.checkpoint_sha256(ckpt.resolve_checkpoint(run))
-        path = self.out / "scores" / f"{v.key}.json"
+        path = self.out / "scores" / f"{self.run_name(v, seed)}.json"
         model, _ = load_dawn(run, self._torch_device())
         windows = self._windows(model)
         old = _read_json(path)
@@ -262,8 +356,7 @@ class TrainedAblation:
         old = _read_json(path)
         if old is not None and old.get("windows") == self._eval_id and old.get("seed") == self.seed:
             return old["rows"]
-        first = next(iter(self.variants.values()))
-        model, _ = load_dawn(self.variant_dir(first), self._torch_device())
+        model, _ = load_dawn(self._dir(self.runs[0]), self._torch_device())
         data = eval_windows(Dataset(self.data), model, self.splits, self.limit, with_train=True)
         rows = score(self.protocol, baselines(data, self.protocol, seed=self.seed), data.scenes)
         _write_json(path, {"windows": self._eval_id, "seed": self.seed, "rows": rows})
@@ -277,21 +370,22 @@ class TrainedAblation:
     # all ------------------------------------------------------------------------------------------------
     def run(self) -> dict[str, Any]:
         start, cpu_start = time.perf_counter(), time.process_time()
-        n = len(self.variants)
+        n = len(self.runs)
         self.train_all()
-        scores = {}
-        for i, v in enumerate(self.variants.values(), 1):
-            _log(f"==> scoring variant {i}/{n}: {v.key}")
-            scores[v.key] = self.score_variant(v)
+        by_seed: dict[int, dict[str, dict[str, float]]] = {s: {} for s in self.train_seeds}
+        for i, r in enumerate(self.runs, 1):
+            _log(f"==> scoring variant {i}/{n}: {self._name(r)}")
+            by_seed[r.seed][r.variant.key] = self.score_variant(r.variant, r.seed)
         controls = self.controls()
-        tables = fill(self.tables, scores, self.protocol)
+        tables = fill(self.tables, mean_scores(list(by_seed.values())), self.protocol)
         doc = {
             "protocol": self.protocol,
             "windows": len(self._eval),
             "stage4_epochs": self.epochs or self.base.stage4.epochs,
+            "train_seeds": self.train_seeds,
             "tables": tables,
             "controls": controls,
-            "variants": {k: self._variant_record(v) for k, v in self.variants.items()},
+            "variants": {self._name(r): self._variant_record(r) for r in self.runs},
             "rows": {t: {label: v.key for label, v in rows.items()} for t, rows in self.tables.items()},
             "shared": {
                 k: {"wall_s": c.wall_s, "cpu_s": c.cpu_s}
@@ -301,15 +395,30 @@ class TrainedAblation:
             "this_run_s": time.perf_counter() - start,
             "this_run_cpu_s": time.process_time() - cpu_start,
         }
+        if len(self.train_seeds) > 1:
+            head = headline(self.protocol)
+            doc["tables_by_seed"] = {
+                str(s): fill(self.tables, sc, self.protocol) for s, sc in by_seed.items()
+            }
+            doc["seed_spread"] = seed_spread(by_seed, self.variants, self._reference(), head)
         self.write(doc)
         return doc
 
-    def _variant_record(self, v: Variant) -> dict[str, Any]:
-        run = self.variant_dir(v)
+    def _reference(self) -> str | None:
+        """The key of full DAWN (the pipeline's K and T_w) when the tables train it: what the spread
+        table differences every row from."""
+        for table, label in (("coupling", "DAWN"), ("components", COMPONENTS[-1])):
+            if label in self.tables.get(table, {}):
+                return self.tables[table][label].key
+        return None
+
+    def _variant_record(self, r: _Run) -> dict[str, Any]:
+        v, run = r.variant, self._dir(r)
         info = _read_json(run / "run.json") or {}
-        score = _read_json(self.out / "scores" / f"{v.key}.json") or {}
+        score = _read_json(self.out / "scores" / f"{self._name(r)}.json") or {}
         return {
             "description": v.description,
+            "train_seed": r.seed,
             "overrides": v.overrides,
             "parent": v.parent,
             "cache": v.cache,
@@ -325,13 +434,24 @@ class TrainedAblation:
         cfg = self.base.model
         horizon_a = cfg.trajectory.poses * cfg.trajectory.dt
         head = headline(self.protocol)
+        seeds = doc["train_seeds"]
+        trained = (
+            f"same data, schedule and seed ({seeds[0]})"
+            if len(seeds) == 1
+            else f"same data and schedule, once per stage-4 training seed ({', '.join(map(str, seeds))}): "
+            "every table cell is the mean over the seeds"
+        )
         lines = [
             f"# DAWN trained ablations ({self.protocol}, {doc['windows']} held-out windows, "
             f"{doc['stage4_epochs']} stage-4 epochs per variant)\n",
-            "Every row is a model trained for it (stage 4 from the shared stage 1-3 checkpoints, same data, "
-            "schedule and seed), scored on the same windows with the same solver noise. "
+            "Every row is a model trained for it (stage 4 from the shared stage 1-3 checkpoints, "
+            f"{trained}), scored on the same windows with the same solver noise. "
             f"Latency: median ms to plan one window from its clip, batch 1. Definitions: {_definitions()}\n",
             markdown_trained(doc["tables"], self.protocol, horizon_a, doc["controls"]),
+        ]
+        if "seed_spread" in doc:
+            lines.append(markdown_spread(doc["seed_spread"], seeds, head))
+        lines += [
             "### Variants\n",
             "| variant | definition | stage-4 steps | train s | train CPU s | score s | score CPU s |",
             "|---|---|---:|---:|---:|---:|---:|",

@@ -19,14 +19,14 @@ from tests.fixtures.training import one_thread, tiny_pipeline_text
 ARGS = ("--rounds", "1,2", "--horizons", "0,1,2", "--tokens", "4,8", "--epochs", "1", "--limit", "6")
 
 
-def _run(pipeline: Path, data: Path, out: Path, jobs: int = 1) -> None:
+def _run(pipeline: Path, data: Path, out: Path, jobs: int = 1, extra: tuple[str, ...] = ()) -> None:
     from dawn_model.cli import app
 
     with one_thread():
         result = CliRunner().invoke(
             app,
             ["ablate", "--train", "--pipeline", str(pipeline), "--data", str(data), "--out", str(out)]
-            + [*ARGS, "--split", "val", "--jobs", str(jobs)],
+            + [*ARGS, "--split", "val", "--jobs", str(jobs), *extra],
         )
     assert result.exit_code == 0, result.output
 
@@ -117,6 +117,78 @@ def test_a_second_run_trains_and_scores_nothing_again(ablation):
     assert again["tables"] == doc["tables"] and again["controls"] == doc["controls"]
     assert {p: p.stat().st_mtime for p in out.rglob("model.safetensors")} == mtimes
     assert time.perf_counter() - start < 0.5 * first
+
+
+COUPLING = ("dawn-K1-T2s", "dawn-K1-T2s-no-w2a", "dawn-K1-T2s-no-a2w")
+
+
+@pytest.fixture(scope="module")
+def seeded(ablation, tmp_path_factory) -> tuple[Path, dict, dict, dict[Path, float]]:
+    """The coupling table with stage-4 seeds 0 and 1, in a copy of the first run's folder (whose seed-0
+    runs it reuses): (output folder, its ablation.json, the first run's, mtimes of the copied weights)."""
+    pipeline, data, out, doc, _ = ablation
+    copy = tmp_path_factory.mktemp("ablate-seeds") / "out"
+    shutil.copytree(out, copy)
+    mtimes = {p: p.stat().st_mtime for p in (copy / "variants").rglob("model.safetensors")}
+    _run(pipeline, data, copy, jobs=2, extra=("--tables", "coupling", "--train-seeds", "0,1"))
+    return copy, json.loads((copy / "ablation.json").read_text()), doc, mtimes
+
+
+def _weights(run: Path) -> dict:
+    from safetensors.torch import load_file
+
+    return load_file(ckpt.resolve_checkpoint(run) / ckpt.MODEL_FILE)
+
+
+def test_each_training_seed_trains_its_own_model_and_seed_0_is_reused(seeded):
+    out, doc, _, mtimes = seeded
+    assert doc["train_seeds"] == [0, 1]
+    for p, t in mtimes.items():
+        assert p.stat().st_mtime == t, p  # the pipeline's own seed: the first run's models, untouched
+    names = {p.name for p in (out / "variants").iterdir()}
+    assert {f"{k}-seed1" for k in COUPLING} <= names and not any(n.endswith("-seed0") for n in names)
+    for key in COUPLING:
+        seed0, seed1 = _weights(out / "variants" / key), _weights(out / "variants" / f"{key}-seed1")
+        assert seed0.keys() == seed1.keys()
+        assert any(not (seed0[k] == seed1[k]).all() for k in seed0), key  # another seed, another model
+        state = ckpt.read_state(ckpt.resolve_checkpoint(out / "variants" / f"{key}-seed1"))
+        shared = out / "shared" / "runs" / "stage3" / "final"
+        assert Path(state["lineage"]["parent"]["path"]) == shared.resolve()  # the same stage 3
+        assert doc["variants"][f"{key}-seed1"]["train_seed"] == 1
+
+
+def test_seed_tables_hold_the_mean_and_the_spread_pairs_each_seed(seeded):
+    out, doc, first, _ = seeded
+    per = doc["tables_by_seed"]
+    assert per["0"]["coupling"] == first["tables"]["coupling"]  # seed 0 scores are the first run's
+    for label, row in doc["tables"]["coupling"].items():
+        for metric, value in row.items():
+            expect = (per["0"]["coupling"][label][metric] + per["1"]["coupling"][label][metric]) / 2
+            assert value == pytest.approx(expect), (label, metric)
+    spread = doc["seed_spread"]
+    assert set(spread) == set(COUPLING)
+    labels = dict(zip(COUPLING, ("DAWN", "w/o World -> Action", "w/o Action -> World")))
+    pdms = {k: [per[s]["coupling"][labels[k]]["PDMS"] for s in ("0", "1")] for k in COUPLING}
+    assert "vs_dawn" not in spread["dawn-K1-T2s"]
+    for key in COUPLING:
+        assert spread[key]["per_seed"] == pytest.approx(pdms[key])
+        assert spread[key]["sd"] == pytest.approx(abs(pdms[key][0] - pdms[key][1]) / 2**0.5)
+        if key != "dawn-K1-T2s":
+            diff = [a - b for a, b in zip(pdms[key], pdms["dawn-K1-T2s"])]
+            assert spread[key]["vs_dawn"] == pytest.approx(diff)
+    text = (out / "ablation.md").read_text()
+    assert "### Training-seed spread" in text
+    assert "| variant | seed 0 | seed 1 | mean | sd | vs DAWN |" in text
+    assert "once per stage-4 training seed (0, 1)" in text
+
+
+def test_train_seeds_without_train_is_refused(ablation):
+    from dawn_model.cli import app
+
+    _, data, out, _, _ = ablation
+    args = ["ablate", "--checkpoint", str(out / "variants" / "proposal"), "--data", str(data)]
+    result = CliRunner().invoke(app, [*args, "--train-seeds", "0,1"])
+    assert result.exit_code == 2 and "--train-seeds" in result.output
 
 
 def test_a_pipeline_that_is_not_interactive_is_refused(tmp_path):
