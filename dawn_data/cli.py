@@ -50,6 +50,12 @@ def synth(
     writer_option: list[str] = typer.Option(
         [], "--option", "-O", help="Extra KEY=VALUE option of the format's writer, e.g. mcap: flavour=ros2."
     ),
+    workers: int = typer.Option(
+        1,
+        "--workers",
+        min=1,
+        help="Processes rendering logs at once (the files are byte-identical whatever the number).",
+    ),
 ) -> None:
     """Write a small synthetic corpus of the procedural world in SOURCE's real on-disk format."""
     from dawn_data.synth import get_writer
@@ -59,7 +65,8 @@ def synth(
         raise FileExistsError(f"{out} exists; choose a new folder")
     writer = get_writer(source)
     extra = _key_values(writer_option, "--option")
-    accepted = set(inspect.signature(writer).parameters) - {"out", "logs", "seconds", "seed"}
+    own = {"out", "logs", "seconds", "seed", "workers", "progress"}  # set by the command's own options
+    accepted = set(inspect.signature(writer).parameters) - own
     unknown = sorted(set(extra) - accepted)
     if unknown:
         raise typer.BadParameter(f"{source} writer has no option {unknown}; it accepts {sorted(accepted)}")
@@ -68,7 +75,9 @@ def synth(
 
         parse_scenarios(scenarios)  # a misspelt family fails here, before anything is written
         extra["scenarios"] = scenarios
-    writer(out, logs=logs, seconds=seconds, seed=seed, **extra)
+    with progress_bar(f"synth {source}", "log", total=logs) as bar:
+        progress = bar_progress(bar)
+        writer(out, logs=logs, seconds=seconds, seed=seed, workers=workers, progress=progress, **extra)
     typer.echo(f"wrote {logs} synthetic {source} logs of {seconds:g} s to {out}")
 
 

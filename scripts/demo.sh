@@ -22,8 +22,8 @@ DATA="$OUT/datasets/navsim"
 # outcome only the camera shows (plain logs in between); DEMO_SCENARIOS= gives the plain world
 SCENARIOS=${DEMO_SCENARIOS-all}
 step "synthetic corpora: NAVSIM/OpenScene ($LOGS logs x ${SECONDS_PER_LOG} s) and nuScenes (4 logs), scenarios: ${SCENARIOS:-none}"
-dawn-data synth navsim --out "$OUT/raw/navsim" --logs "$LOGS" --seconds "$SECONDS_PER_LOG" --seed 0 --scenarios "$SCENARIOS"
-dawn-data synth nuscenes --out "$OUT/raw/nuscenes" --logs 4 --seconds "$SECONDS_PER_LOG" --seed 1 --scenarios "$SCENARIOS"
+dawn-data synth navsim --out "$OUT/raw/navsim" --logs "$LOGS" --seconds "$SECONDS_PER_LOG" --seed 0 --scenarios "$SCENARIOS" --workers "$WORKERS"
+dawn-data synth nuscenes --out "$OUT/raw/nuscenes" --logs 4 --seconds "$SECONDS_PER_LOG" --seed 1 --scenarios "$SCENARIOS" --workers "$WORKERS"
 
 step "convert both to the unified dataset (2 Hz, 256x128 video for the CPU-sized model)"
 dawn-data convert navsim --src "$OUT/raw/navsim" --out "$DATA" --size 256x128 --workers "$WORKERS"

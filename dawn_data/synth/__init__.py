@@ -6,7 +6,8 @@ import importlib
 from collections.abc import Callable
 
 # format name -> "module:function"; the function signature is
-#   write(out: Path, logs: int, seconds: float, seed: int) -> None
+#   write(out: Path, logs: int, seconds: float, seed: int, *, scenarios: str, workers: int,
+#         progress: Callable[[int, int], None] | None, **format_options) -> None
 WRITERS: dict[str, str] = {
     "nuscenes": "dawn_data.synth.nuscenes_format:write",
     "navsim": "dawn_data.synth.navsim_format:write",

@@ -49,6 +49,7 @@ from dawn_data.geometry import (
 from dawn_data.records import Camera
 from dawn_data.staging import atomic_path, staged_folder
 from dawn_data.synth import render
+from dawn_data.synth.parallel import Progress, map_logs
 from dawn_data.synth.world import EGO_WHEELBASE, SynthLog, simulate_log
 
 FPS = 20
@@ -397,13 +398,16 @@ def write(
     *,
     scenarios: str = "",
     image_size: tuple[int, int] = IMAGE_SIZE,
+    workers: int = 1,
+    progress: Progress | None = None,
 ) -> None:
     """Write `logs` simulated logs of `seconds` each as a CoVLA corpus under `out`.
 
     Built in a temporary sibling folder and renamed into place (replacing any previous `out`), so a
-    failure leaves nothing half-written; the same arguments give byte-identical files.
-    `scenarios`: the world's scenario families, e.g. 'light,pedestrian' or 'all' (none by default;
-    dawn_data.synth.scenarios).
+    failure leaves nothing half-written; the same arguments give byte-identical files, whatever
+    `workers` (processes writing logs at once). `scenarios`: the world's scenario families, e.g.
+    'light,pedestrian' or 'all' (none by default; dawn_data.synth.scenarios); `progress(done, total)`
+    is called as logs finish.
     """
     if image_size[0] % 2 or image_size[1] % 2:
         raise ValueError(f"video size must be even for yuv420p, got {image_size[0]}x{image_size[1]}")
@@ -411,5 +415,11 @@ def write(
     with staged_folder(out) as tmp:
         for sub in ("videos", "states", "captions"):
             (tmp / sub).mkdir(parents=True)
-        for i in range(logs):
-            write_scene(tmp, simulate_log(seed, i, seconds=seconds, hz=FPS, scenarios=scenarios), image_size)
+        jobs = [(tmp, seed, i, seconds, scenarios, image_size) for i in range(logs)]
+        map_logs(_write_log, jobs, workers, progress)
+
+
+def _write_log(
+    root: Path, seed: int, index: int, seconds: float, scenarios: str, image_size: tuple[int, int]
+) -> None:
+    write_scene(root, simulate_log(seed, index, seconds=seconds, hz=FPS, scenarios=scenarios), image_size)

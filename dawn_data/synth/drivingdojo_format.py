@@ -41,6 +41,7 @@ from dawn_data.geometry import rotate_from_ego, rotate_to_ego
 from dawn_data.records import Camera
 from dawn_data.staging import staged_folder
 from dawn_data.synth import render
+from dawn_data.synth.parallel import Progress, map_logs
 from dawn_data.synth.world import EGO_REAR_AXLE, SUBSTEPS_HZ, SynthLog, simulate_log
 
 FPS = 5.0
@@ -120,45 +121,61 @@ def write(
     *,
     scenarios: str = "",
     image_size: tuple[int, int] = IMAGE_SIZE,
+    workers: int = 1,
+    progress: Progress | None = None,
 ) -> None:
     """Write `logs` simulated clips of `seconds` each as a DrivingDojo release under `out`.
 
     The corpus is built in a temporary sibling folder and renamed into place, replacing any
     previous `out`, so a failure leaves nothing half-written behind.
     `scenarios`: the world's scenario families, e.g. 'light,pedestrian' or 'all' (none by default;
-    dawn_data.synth.scenarios).
+    dawn_data.synth.scenarios). `workers`: processes writing clips at once (the same files whatever
+    the number); `progress(done, total)` is called as clips finish.
     """
     out = Path(out)
     with staged_folder(out) as tmp:
-        _write_corpus(tmp, logs, seconds, seed, image_size, scenarios)
+        _write_corpus(tmp, logs, seconds, seed, image_size, scenarios, workers, progress)
 
 
 def _write_corpus(
-    root: Path, logs: int, seconds: float, seed: int, image_size: tuple[int, int], scenarios: str = ""
+    root: Path,
+    logs: int,
+    seconds: float,
+    seed: int,
+    image_size: tuple[int, int],
+    scenarios: str = "",
+    workers: int = 1,
+    progress: Progress | None = None,
 ) -> None:
+    jobs = [(root, seed, index, seconds, image_size, scenarios) for index in range(logs)]
+    meta = dict(map_logs(_write_clip, jobs, workers, progress))
+    _write_bytes(root / "meta.json", json.dumps(meta, indent=2).encode())
+
+
+def _write_clip(
+    root: Path, seed: int, index: int, seconds: float, image_size: tuple[int, int], scenarios: str
+) -> tuple[str, dict[str, list[str]]]:
+    """One clip's frames, actions and camera file: (clip name, its meta.json entry)."""
     camera = render.front_camera(*image_size, hfov_deg=HFOV_DEG)
     extrinsic = vehicle_extrinsic(camera)
-    meta: dict[str, dict[str, list[str]]] = {}
-    for index in range(logs):
-        sim = simulate_log(seed, index, seconds=seconds, hz=FPS, scenarios=scenarios)
-        name = clip_name(sim, seconds)
-        frames = [f"videos/{name}/{k:06d}.jpg" for k in range(sim.n)]
-        actions = [f"action_info/{name}/{k:06d}.txt" for k in range(sim.n - 1)]
-        for k, rel in enumerate(frames):
-            rgb = render.render(sim, k, camera)  # (H, W, 3) uint8 RGB
-            ok, jpg = cv2.imencode(
-                ".jpg", cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, JPEG_QUALITY]
-            )
-            if not ok:
-                raise RuntimeError(f"JPEG encoding failed for {rel}")
-            _write_bytes(root / rel, jpg.tobytes())
-        rear, heading = rear_axle_path(sim)
-        for rel, t in zip(actions, camera_translations(rear, heading, extrinsic)):
-            _write_bytes(root / rel, format_action(t).encode())
-        info = json.dumps(camera_info(camera, extrinsic), indent=2)
-        _write_bytes(root / CAMERA_DIR / name / CAMERA_FILE, info.encode())
-        meta[name] = {"videos": frames, "action_info": actions}
-    _write_bytes(root / "meta.json", json.dumps(meta, indent=2).encode())
+    sim = simulate_log(seed, index, seconds=seconds, hz=FPS, scenarios=scenarios)
+    name = clip_name(sim, seconds)
+    frames = [f"videos/{name}/{k:06d}.jpg" for k in range(sim.n)]
+    actions = [f"action_info/{name}/{k:06d}.txt" for k in range(sim.n - 1)]
+    for k, rel in enumerate(frames):
+        rgb = render.render(sim, k, camera)  # (H, W, 3) uint8 RGB
+        ok, jpg = cv2.imencode(
+            ".jpg", cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, JPEG_QUALITY]
+        )
+        if not ok:
+            raise RuntimeError(f"JPEG encoding failed for {rel}")
+        _write_bytes(root / rel, jpg.tobytes())
+    rear, heading = rear_axle_path(sim)
+    for rel, t in zip(actions, camera_translations(rear, heading, extrinsic)):
+        _write_bytes(root / rel, format_action(t).encode())
+    info = json.dumps(camera_info(camera, extrinsic), indent=2)
+    _write_bytes(root / CAMERA_DIR / name / CAMERA_FILE, info.encode())
+    return name, {"videos": frames, "action_info": actions}
 
 
 def _write_bytes(path: Path, data: bytes) -> None:

@@ -55,6 +55,7 @@ from dawn_data.geometry import matrix_to_quaternion_xyzw, yaw_to_quaternion_xyzw
 from dawn_data.records import Camera
 from dawn_data.staging import staged_folder
 from dawn_data.synth import render
+from dawn_data.synth.parallel import Progress, map_logs
 from dawn_data.synth.world import SynthLog, simulate_log
 
 FLAVOURS = ("json", "ros2", "protobuf", "ros1")
@@ -770,8 +771,11 @@ def write(
     flavour: str | None = None,
     image_size: tuple[int, int] = IMAGE_SIZE,
     compression: str = "zstd",
+    workers: int = 1,
+    progress: Progress | None = None,
 ) -> None:
-    """Write `logs` simulated logs of `seconds` each as `out/<log>.mcap`.
+    """Write `logs` simulated logs of `seconds` each as `out/<log>.mcap`, `workers` at once (the same
+    files whatever the number; `progress(done, total)` is called as logs finish).
 
     `flavour` None cycles through FLAVOURS by log index (json, ros2, protobuf, ros1); one of them
     writes all logs in that flavour. The corpus is built in a temporary sibling folder and renamed into
@@ -783,7 +787,20 @@ def write(
         raise ValueError(f"flavour must be one of {FLAVOURS} or None, got {flavour!r}")
     out = Path(out)
     with staged_folder(out) as tmp:
-        for index in range(logs):
-            log = simulate_log(seed, index, seconds, hz=SIM_HZ, scenarios=scenarios)
-            kind = flavour or FLAVOURS[index % len(FLAVOURS)]
-            write_recording(tmp / f"{log.name}.mcap", log, kind, image_size, compression)
+        kinds = [flavour or FLAVOURS[i % len(FLAVOURS)] for i in range(logs)]
+        jobs = [(tmp, seed, i, seconds, scenarios, kinds[i], image_size, compression) for i in range(logs)]
+        map_logs(_write_log, jobs, workers, progress)
+
+
+def _write_log(
+    root: Path,
+    seed: int,
+    index: int,
+    seconds: float,
+    scenarios: str,
+    kind: str,
+    image_size: tuple[int, int],
+    compression: str,
+) -> None:
+    log = simulate_log(seed, index, seconds, hz=SIM_HZ, scenarios=scenarios)
+    write_recording(root / f"{log.name}.mcap", log, kind, image_size, compression)

@@ -33,6 +33,7 @@ from dawn_data.geometry import quaternion_wxyz_to_matrix, transform_matrix, yaw_
 from dawn_data.records import Agent, Camera
 from dawn_data.staging import staged_folder
 from dawn_data.synth import render
+from dawn_data.synth.parallel import Progress, map_logs
 from dawn_data.synth.scenarios import CROSSING_WIDTH
 from dawn_data.synth.world import MAX_SPEED, SynthLog, simulate_log
 
@@ -470,10 +471,21 @@ def write_gpkg(path: Path, rows: dict[str, list[dict]], last_change: str) -> Non
 # The corpus
 
 
-def write(out: Path, logs: int = 4, seconds: float = 20.0, seed: int = 0, scenarios: str = "") -> None:
+def write(
+    out: Path,
+    logs: int = 4,
+    seconds: float = 20.0,
+    seed: int = 0,
+    scenarios: str = "",
+    *,
+    workers: int = 1,
+    progress: Progress | None = None,
+) -> None:
     """Write `logs` synthetic logs of `seconds` each as a NAVSIM / OpenScene corpus at `out`.
 
     `scenarios`: the world's scenario families, e.g. 'light,pedestrian' or 'all' (none by default).
+    `workers`: processes rendering the logs' images (the same files whatever the number);
+    `progress(done, total)` is called as logs finish.
 
     The corpus is built in a temporary sibling folder and renamed into place, replacing any
     previous corpus there; a failure leaves nothing behind.
@@ -482,15 +494,24 @@ def write(out: Path, logs: int = 4, seconds: float = 20.0, seed: int = 0, scenar
         raise ValueError(f"logs must be at least 1, got {logs}")
     out = Path(out)
     with staged_folder(out) as tmp:
-        _write_corpus(tmp, logs, seconds, seed, scenarios)
+        _write_corpus(tmp, logs, seconds, seed, scenarios, workers, progress)
 
 
-def _write_corpus(root: Path, logs: int, seconds: float, seed: int, scenarios: str = "") -> None:
+def _write_corpus(
+    root: Path,
+    logs: int,
+    seconds: float,
+    seed: int,
+    scenarios: str = "",
+    workers: int = 1,
+    progress: Progress | None = None,
+) -> None:
     sims = [simulate_log(seed, i, seconds, SIM_HZ, scenarios) for i in range(logs)]
     rig = camera_rig()
     by_location: dict[str, list[int]] = {}
     for i, log in enumerate(sims):
         by_location.setdefault(log.map_location, []).append(i)
+    images = []
     for i, log in enumerate(sims):
         split = split_of(i, logs)
         frames_count = len(range(0, log.n, FRAME_STRIDE))
@@ -499,11 +520,12 @@ def _write_corpus(root: Path, logs: int, seconds: float, seed: int, scenarios: s
         position = members.index(i)
         connectors = lane_connector_ids([sims[j] for j in members])[position]
         frames = frame_dicts(log, seed, name, rig, ego_roadblock_ids(position), connectors)
-        write_images(log, frames, rig, root / "sensor_blobs" / split)
+        images.append((log, frames, rig, root / "sensor_blobs" / split))
         pkl = root / "navsim_logs" / split / f"{name}.pkl"
         pkl.parent.mkdir(parents=True, exist_ok=True)
         with open(pkl, "wb") as f:
             pickle.dump(frames, f, protocol=pickle.HIGHEST_PROTOCOL)
+    map_logs(write_images, images, workers, progress)
     for location, members in sorted(by_location.items()):
         first = datetime.fromtimestamp(int(sims[members[0]].t_us[0]) / 1e6, tz=timezone.utc)
         write_gpkg(

@@ -44,6 +44,7 @@ from dawn_data.records import Agent, Camera
 from dawn_data.sources.nuscenes import TABLES
 from dawn_data.staging import staged_folder
 from dawn_data.synth import render
+from dawn_data.synth.parallel import Progress, map_logs
 from dawn_data.synth.world import SynthLog, simulate_log
 
 VERSION = "v1.0-mini"
@@ -801,23 +802,45 @@ def write(
     *,
     scenarios: str = "",
     image_size: tuple[int, int] = IMAGE_SIZE,
+    workers: int = 1,
+    progress: Progress | None = None,
 ) -> None:
     """Write `logs` simulated logs of `seconds` each as a nuScenes v1.0-mini release under `out`.
 
     The corpus is built in a temporary sibling folder and renamed into place, replacing any
     previous `out`, so a failure leaves nothing half-written behind.
     `scenarios`: the world's scenario families, e.g. 'light,pedestrian' or 'all' (none by default;
-    dawn_data.synth.scenarios).
+    dawn_data.synth.scenarios). `workers`: processes rendering the logs' images (the same files
+    whatever the number); `progress(done, total)` is called as logs finish.
     """
     if logs < 1 or seconds <= 0:
         raise ValueError(f"need at least one log of positive length, got logs={logs}, seconds={seconds}")
     out = Path(out)
     with staged_folder(out) as tmp:
-        _write_corpus(tmp, logs, seconds, seed, image_size, scenarios)
+        _write_corpus(tmp, logs, seconds, seed, image_size, scenarios, workers, progress)
+
+
+def write_jpegs(sim: SynthLog, camera: Camera, images: list[tuple[int, Path]]) -> None:
+    """Render and write one log's camera images: (simulation step, file) pairs."""
+    for step, path in images:
+        rgb = render.render(sim, step, camera)  # (H, W, 3) uint8 RGB
+        ok, jpg = cv2.imencode(
+            ".jpg", cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, JPEG_QUALITY]
+        )
+        if not ok:
+            raise RuntimeError(f"JPEG encoding failed for {path}")
+        path.write_bytes(jpg.tobytes())
 
 
 def _write_corpus(
-    root: Path, logs: int, seconds: float, seed: int, image_size: tuple[int, int], scenarios: str = ""
+    root: Path,
+    logs: int,
+    seconds: float,
+    seed: int,
+    image_size: tuple[int, int],
+    scenarios: str = "",
+    workers: int = 1,
+    progress: Progress | None = None,
 ) -> None:
     tables = Tables(seed)
     expansion = MapExpansion(seed)
@@ -826,24 +849,23 @@ def _write_corpus(
     sims = [simulate_log(seed, i, seconds=seconds, scenarios=scenarios) for i in range(logs)]
     location = map_location(sims[0].map_location if sims else None)
     drivable_all: list[Polygon] = []
+    jpegs = []
     for i, (sim, scene) in enumerate(zip(sims, names)):
         files = add_log(tables, sim, i, scene, location, camera)
+        images = []
         for rel, (kind, payload) in files:
             path = root / rel
             path.parent.mkdir(parents=True, exist_ok=True)
             if kind == "jpg":
-                rgb = render.render(sim, payload, camera)  # (H, W, 3) uint8 RGB
-                ok, jpg = cv2.imencode(
-                    ".jpg", cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, JPEG_QUALITY]
-                )
-                assert ok
-                path.write_bytes(jpg.tobytes())
+                images.append((payload, path))
             else:
                 path.write_bytes(payload)
+        jpegs.append((sim, camera, images))
         drivable, lanes, markings = road_layers(sim)
         expansion.add_road(drivable, lanes, markings)
         drivable_all.extend(polygons_of(drivable))
         write_can_bus(root, scene, sim)
+    map_logs(write_jpegs, jpegs, workers, progress)
 
     # The devkit's map masks put the global origin at the bottom-left pixel: the canvas spans
     # from (0, 0) to beyond every road.

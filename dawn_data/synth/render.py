@@ -511,19 +511,31 @@ def _ground_quad(road, s0: float, s1: float, d0: float, d1: float) -> np.ndarray
     return np.concatenate([pts, np.zeros((4, 1))], -1)
 
 
+def _mark_quads(log: SynthLog) -> list[tuple[float, list[np.ndarray]]]:
+    """[(arc length, ground quads (4, 3))] of every stop line and zebra crossing of the log.
+
+    They are fixed in the world, so they are built once per log (kept in the road's cache) instead of
+    once per image: the same arithmetic, a third of a scenario log's rendering time.
+    """
+    cache = log.road._cache
+    key = ("marks", len(log.signals), len(log.crossings))
+    if key not in cache:
+        road, lw = log.road, log.road.lane_width
+        marks = [
+            (sig.s_line, [_ground_quad(road, sig.s_line - 0.45, sig.s_line, -lw + 0.1, -0.1)])
+            for sig in log.signals
+        ]
+        for cr in log.crossings:
+            s0, s1 = cr.s - CROSSING_WIDTH / 2, cr.s + CROSSING_WIDTH / 2
+            stripes = [_ground_quad(road, s0, s1, d, d + 0.5) for d in np.arange(-lw + 0.25, lw - 0.25, 1.0)]
+            marks.append((cr.s, stripes))
+        cache[key] = marks
+    return cache[key]
+
+
 def _draw_marks(img: np.ndarray, view: _View, log: SynthLog, s_cam: float) -> None:
     """Stop lines across the ego lane and zebra stripes across both lanes, on the road surface."""
-    road, lw = log.road, log.road.lane_width
-    quads = []
-    for sig in log.signals:
-        if abs(sig.s_line - s_cam) < MARKING_RANGE:
-            quads.append(_ground_quad(road, sig.s_line - 0.45, sig.s_line, -lw + 0.1, -0.1))
-    for cr in log.crossings:
-        if abs(cr.s - s_cam) < MARKING_RANGE:
-            for d in np.arange(-lw + 0.25, lw - 0.25, 1.0):
-                quads.append(
-                    _ground_quad(road, cr.s - CROSSING_WIDTH / 2, cr.s + CROSSING_WIDTH / 2, d, d + 0.5)
-                )
+    quads = [q for s, group in _mark_quads(log) if abs(s - s_cam) < MARKING_RANGE for q in group]
     for q in quads:
         poly = view.polygon(view.to_cam(q))
         if poly is not None and len(poly) >= 3:
