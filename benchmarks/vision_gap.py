@@ -9,6 +9,12 @@ prints, for the held-out (test) windows of each scenario family and overall, bot
 error is, the information a planner can only get from the image.
 
     python benchmarks/vision_gap.py [--logs 40] [--seconds 20] [--seed 0] [--epochs 300]
+        [--ensemble N] [--dataset PATH [--future 12]]
+
+`--ensemble N` trains each MLP with N seeds (seed, seed + 1, ...) and scores the mean of their plans,
+printing the single seeds' range beside it: how much of a gap is the MLPs' training noise.
+`--dataset` scores an existing converted scenario dataset instead of synthesising one (e.g.
+`demo_out/datasets/navsim`, indexed by `make demo` with 12 future frames: `--future 12`).
 
 The issue's target: the gap is at least 30 % on the light, pedestrian and stopped families.
 """
@@ -20,10 +26,11 @@ import tempfile
 import time
 from pathlib import Path
 
+import numpy as np
 import torch
 
 from dawn_data.convert import ConvertOptions, convert
-from dawn_data.dataset import Dataset
+from dawn_data.dataset import Dataset, windows_filename
 from dawn_data.synth import get_writer
 from dawn_data.windows import build_index
 from dawn_model.eval.baselines import EgoStatusMLP, constant_velocity_scenes
@@ -40,7 +47,10 @@ def main() -> None:
     ap.add_argument("--seconds", type=float, default=20.0)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--epochs", type=int, default=300)
-    ap.add_argument("--workers", type=int, default=1, help="conversion processes")
+    ap.add_argument("--workers", type=int, default=1, help="synthesis and conversion processes")
+    ap.add_argument("--ensemble", type=int, default=1, help="seeds per MLP, their plans averaged")
+    ap.add_argument("--dataset", type=Path, default=None, help="an existing scenario dataset to score")
+    ap.add_argument("--future", type=int, default=FUTURE, help="future frames of the windows (index)")
     ap.add_argument(
         "--keep",
         type=Path,
@@ -53,38 +63,56 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as tmp_name:
         root = args.keep or Path(tmp_name)
         t0 = time.perf_counter()
-        reuse = args.keep is not None and (root / "ds").exists()  # a corpus kept by an earlier run
+        # a dataset given, or a corpus kept by an earlier run
+        reuse = args.dataset is not None or (args.keep is not None and (root / "ds").exists())
         if not reuse:
             writer = get_writer("navsim")
-            writer(root / "src", logs=args.logs, seconds=args.seconds, seed=args.seed, scenarios="all")
+            writer(
+                root / "src",
+                logs=args.logs,
+                seconds=args.seconds,
+                seed=args.seed,
+                scenarios="all",
+                workers=args.workers,
+            )
         t1 = time.perf_counter()
         if not reuse:
             convert("navsim", root / "src", root / "ds", options=ConvertOptions(), workers=args.workers)
-        ds = Dataset(root / "ds")
-        build_index(ds, HISTORY, FUTURE, 1)
-        train = load_scenes(ds, split="train", history=HISTORY, future=FUTURE)
-        test = load_scenes(ds, split="test", history=HISTORY, future=FUTURE)
+        ds = Dataset(args.dataset or root / "ds")
+        if not (ds.root / "index" / windows_filename(HISTORY, args.future, 1)).exists():
+            build_index(ds, HISTORY, args.future, 1)
+        train = load_scenes(ds, split="train", history=HISTORY, future=args.future)
+        test = load_scenes(ds, split="test", history=HISTORY, future=args.future)
         t2 = time.perf_counter()
-        ego = EgoStatusMLP(POSES, history=HISTORY, seed=args.seed)
-        ego.fit(train, epochs=args.epochs)
-        privileged = PrivilegedMLP(POSES, history=HISTORY, seed=args.seed)
-        privileged.fit(train, epochs=args.epochs)
+        seeds = range(args.seed, args.seed + args.ensemble)
+        single: dict[str, list[np.ndarray]] = {"ego-status MLP": [], "privileged MLP": []}
+        for s in seeds:
+            for name, cls in (("ego-status MLP", EgoStatusMLP), ("privileged MLP", PrivilegedMLP)):
+                mlp = cls(POSES, history=HISTORY, seed=s)
+                mlp.fit(train, epochs=args.epochs)
+                single[name].append(mlp.predict(test))
         t3 = time.perf_counter()
         plans = {
             "constant velocity": constant_velocity_scenes(test, POSES),
-            "ego-status MLP": ego.predict(test),
-            "privileged MLP": privileged.predict(test),
+            **{name: np.mean(p, axis=0) for name, p in single.items()},
         }
 
-    print(
-        f"corpus: {args.logs} NAVSIM logs of {args.seconds:g} s, seed {args.seed}, scenarios all; "
-        f"{len(train)} train / {len(test)} test windows (h{HISTORY} f{FUTURE})"
+    corpus = (
+        f"dataset {args.dataset}"
+        if args.dataset is not None
+        else f"{args.logs} NAVSIM logs of {args.seconds:g} s, seed {args.seed}, scenarios all"
     )
-    print(f"time: synth {t1 - t0:.0f} s, convert + index + scenes {t2 - t1:.0f} s, both MLPs {t3 - t2:.0f} s")
+    each = f"mean plan of {args.ensemble} seeds per MLP" if args.ensemble > 1 else f"MLP seed {args.seed}"
+    print(
+        f"corpus: {corpus}; {len(train)} train / {len(test)} test windows (h{HISTORY} f{args.future}); {each}"
+    )
+    print(f"time: synth {t1 - t0:.0f} s, convert + index + scenes {t2 - t1:.0f} s, MLPs {t3 - t2:.0f} s")
     print()
     print("L2@3s (m, UniAD convention) on the test windows")
-    print("| family | windows | constant velocity | ego-status MLP | privileged MLP | gap |")
-    print("|---|---:|---:|---:|---:|---:|")
+    spread = args.ensemble > 1
+    extra = " ego-status MLP, single seeds | privileged MLP, single seeds |" if spread else ""
+    print(f"| family | windows | constant velocity | ego-status MLP | privileged MLP | gap |{extra}")
+    print("|---|---:|---:|---:|---:|---:|" + ("---:|---:|" if spread else ""))
     groups = {**family_groups(test), "overall": list(range(len(test)))}
     gaps = {}
     for family, idx in groups.items():
@@ -92,9 +120,14 @@ def main() -> None:
         row = {name: l2_at(p[idx], part) for name, p in plans.items()}
         gaps[family] = 1.0 - row["privileged MLP"] / row["ego-status MLP"]
         mark = " (target >= 30 %)" if family in GAP_FAMILIES else ""
+        ranges = ""
+        if spread:
+            for name in single:
+                values = [l2_at(p[idx], part) for p in single[name]]
+                ranges += f" {min(values):.2f}-{max(values):.2f} |"
         print(
             f"| {family} | {len(idx)} | {row['constant velocity']:.2f} | {row['ego-status MLP']:.2f} | "
-            f"{row['privileged MLP']:.2f} | {100 * gaps[family]:.0f} %{mark} |"
+            f"{row['privileged MLP']:.2f} | {100 * gaps[family]:.0f} %{mark} |{ranges}"
         )
     ok = all(gaps[f] >= 0.30 for f in GAP_FAMILIES if f in gaps)
     print()
