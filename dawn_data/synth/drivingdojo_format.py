@@ -34,7 +34,6 @@ from collections.abc import Sequence
 from datetime import datetime, timezone
 from pathlib import Path
 
-import cv2
 import numpy as np
 
 from dawn_data.geometry import rotate_from_ego, rotate_to_ego
@@ -132,24 +131,10 @@ def write(
     dawn_data.synth.scenarios). `workers`: processes writing clips at once (the same files whatever
     the number); `progress(done, total)` is called as clips finish.
     """
-    out = Path(out)
-    with staged_folder(out) as tmp:
-        _write_corpus(tmp, logs, seconds, seed, image_size, scenarios, workers, progress)
-
-
-def _write_corpus(
-    root: Path,
-    logs: int,
-    seconds: float,
-    seed: int,
-    image_size: tuple[int, int],
-    scenarios: str = "",
-    workers: int = 1,
-    progress: Progress | None = None,
-) -> None:
-    jobs = [(root, seed, index, seconds, image_size, scenarios) for index in range(logs)]
-    meta = dict(map_logs(_write_clip, jobs, workers, progress))
-    _write_bytes(root / "meta.json", json.dumps(meta, indent=2).encode())
+    with staged_folder(Path(out)) as tmp:
+        jobs = [(tmp, seed, index, seconds, image_size, scenarios) for index in range(logs)]
+        meta = dict(map_logs(_write_clip, jobs, workers, progress))
+        _write_bytes(tmp / "meta.json", json.dumps(meta, indent=2).encode())
 
 
 def _write_clip(
@@ -163,13 +148,7 @@ def _write_clip(
     frames = [f"videos/{name}/{k:06d}.jpg" for k in range(sim.n)]
     actions = [f"action_info/{name}/{k:06d}.txt" for k in range(sim.n - 1)]
     for k, rel in enumerate(frames):
-        rgb = render.render(sim, k, camera)  # (H, W, 3) uint8 RGB
-        ok, jpg = cv2.imencode(
-            ".jpg", cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, JPEG_QUALITY]
-        )
-        if not ok:
-            raise RuntimeError(f"JPEG encoding failed for {rel}")
-        _write_bytes(root / rel, jpg.tobytes())
+        _write_bytes(root / rel, render.jpeg(render.render(sim, k, camera), JPEG_QUALITY))
     rear, heading = rear_axle_path(sim)
     for rel, t in zip(actions, camera_translations(rear, heading, extrinsic)):
         _write_bytes(root / rel, format_action(t).encode())

@@ -44,7 +44,6 @@ from pathlib import Path
 from typing import Any
 
 import av
-import cv2
 import numpy as np
 from mcap.writer import CompressionType
 from mcap.writer import Writer as McapWriter
@@ -610,15 +609,6 @@ def _messages(log: SynthLog, cam: Camera, rng: np.random.Generator) -> list[tupl
     return out
 
 
-def _jpeg(rgb: np.ndarray) -> bytes:
-    ok, buf = cv2.imencode(
-        ".jpg", np.ascontiguousarray(rgb[..., ::-1]), [cv2.IMWRITE_JPEG_QUALITY, JPEG_QUALITY]
-    )
-    if not ok:
-        raise RuntimeError("JPEG encoding failed")
-    return buf.tobytes()
-
-
 def _payload(
     log: SynthLog, flavour: str, cam: Camera, kind: str, stamp: int, arg, video: H264Stream | None = None
 ) -> dict[str, Any]:
@@ -639,7 +629,7 @@ def _payload(
         rgb = render.render(log, arg, cam)
         if flavour == "protobuf":
             return foxglove_compressed_video(stamp, CAMERA_FRAME, video.encode(rgb))
-        data = _jpeg(rgb)
+        data = render.jpeg(rgb, JPEG_QUALITY)
         if flavour == "json":
             return json_compressed_image(stamp, CAMERA_FRAME, data, "jpeg")
         # the format string compressed_image_transport writes for a JPEG of a colour image

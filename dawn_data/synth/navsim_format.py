@@ -24,7 +24,6 @@ import struct
 from datetime import datetime, timezone
 from pathlib import Path
 
-import cv2
 import numpy as np
 import shapely
 
@@ -250,15 +249,9 @@ def frame_dicts(
 def write_images(log: SynthLog, frames: list[dict], rig: dict[str, Camera], blobs: Path) -> None:
     for k, info in enumerate(frames):
         for cam_name, cam in rig.items():
-            rgb = render.render(log, k * FRAME_STRIDE, cam)  # (H, W, 3) uint8
             path = blobs / info["cams"][cam_name]["data_path"]
             path.parent.mkdir(parents=True, exist_ok=True)
-            ok, jpg = cv2.imencode(
-                ".jpg", cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, JPEG_QUALITY]
-            )
-            if not ok:
-                raise RuntimeError(f"JPEG encoding failed for {path}")
-            path.write_bytes(jpg.tobytes())
+            path.write_bytes(render.jpeg(render.render(log, k * FRAME_STRIDE, cam), JPEG_QUALITY))
 
 
 # ---------------------------------------------------------------------------------------------

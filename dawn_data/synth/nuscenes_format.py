@@ -823,13 +823,7 @@ def write(
 def write_jpegs(sim: SynthLog, camera: Camera, images: list[tuple[int, Path]]) -> None:
     """Render and write one log's camera images: (simulation step, file) pairs."""
     for step, path in images:
-        rgb = render.render(sim, step, camera)  # (H, W, 3) uint8 RGB
-        ok, jpg = cv2.imencode(
-            ".jpg", cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, JPEG_QUALITY]
-        )
-        if not ok:
-            raise RuntimeError(f"JPEG encoding failed for {path}")
-        path.write_bytes(jpg.tobytes())
+        path.write_bytes(render.jpeg(render.render(sim, step, camera), JPEG_QUALITY))
 
 
 def _write_corpus(

@@ -69,11 +69,7 @@ def map_logs(
             ready, _ = wait(pending, return_when=FIRST_COMPLETED)
             for fut in ready:
                 finished(pending.pop(fut), fut.result())
-    except BaseException:
-        for fut in pending:
-            fut.cancel()
-        raise
-    finally:
+    finally:  # on a failure, what is queued is cancelled
         pool.shutdown(wait=True, cancel_futures=True)
         cv2.setNumThreads(threads)
     return results

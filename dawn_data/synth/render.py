@@ -612,6 +612,15 @@ def _draw_signal(img: np.ndarray, view: _View, log: SynthLog, sig, i: int) -> No
             cv2.fillPoly(img, [poly], _fog(color, dist * (0.3 if lit else 1.0)), cv2.LINE_AA, SHIFT)
 
 
+def jpeg(rgb: np.ndarray, quality: int) -> bytes:
+    """A rendered (H, W, 3) uint8 RGB image as JPEG bytes at `quality`, as every synthetic format
+    stores its camera frames."""
+    ok, buf = cv2.imencode(".jpg", cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, quality])
+    if not ok:
+        raise RuntimeError("JPEG encoding failed")
+    return buf.tobytes()
+
+
 def render(log: SynthLog, i: int, camera: Camera, yaw_offset: float = 0.0) -> np.ndarray:
     """(H, W, 3) uint8 RGB image of step `i` seen by `camera` (mounted on the ego via sensor2ego).
 
@@ -667,4 +676,4 @@ def render(log: SynthLog, i: int, camera: Camera, yaw_offset: float = 0.0) -> np
     return img
 
 
-__all__ = ["camera", "front_camera", "render"]
+__all__ = ["camera", "front_camera", "jpeg", "render"]
