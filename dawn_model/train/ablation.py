@@ -256,8 +256,7 @@ class TrainedAblation:
     def train_variant(self, v: Variant, seed: int | None = None) -> Path:
         parent, cache = self.ensure(v.parent), self.ensure(v.cache)
         out = self.variant_dir(v, seed)
-        pipeline = self._pipeline(_Run(v, self.base.stage4.seed if seed is None else seed))
-        clock = self._train(4, pipeline, out, cache=cache, init=parent)
+        clock = self._train(4, v.pipeline(self.base, self.epochs, seed), out, cache=cache, init=parent)
         self._record_training(out, clock.wall_s, clock.cpu_s)
         return out
 
