@@ -58,6 +58,7 @@ class ScenarioRunner:
         self.cut_d = [np.full(n_fine, c.d_park) for c in plan.cutins]
         self.cut_state = [{"s": c.s, "v": 0.0, "t_go": math.nan, "t_cancel": math.nan} for c in plan.cutins]
         self.ego_s = np.full(n_fine, np.nan)
+        self.lag = int(round(plan.reaction / dt))  # the driver's reaction time in fine steps
 
     # -----------------------------------------------------------------------------------------
 
@@ -66,11 +67,14 @@ class ScenarioRunner:
         self.ego_s[f] = ego.s
         front = ego.s + EGO_LENGTH / 2
         obstacles: list[tuple[float, float]] = []
+        # the driver acts on what the scenario showed one reaction time ago (fine step f_seen)
+        seen = t - self.plan.reaction
+        f_seen = max(0, f - self.lag)
         for k, sig in enumerate(self.plan.signals):
             dist = sig.s_line - front
             if dist < -0.5 or dist > 150.0:
                 continue
-            state, cycle = sig.state(t)
+            state, cycle = sig.state(seen)
             if state == "green":
                 continue
             key = (k, cycle)
@@ -80,11 +84,12 @@ class ScenarioRunner:
             if not self.light_go[key]:
                 obstacles.append((dist - 1.0, 0.0))
         for k, cr in enumerate(self.plan.crossings):
-            self._walk(k, f, t, front)
+            self._walk(k, f, t, front, ego.v)
             near_edge = cr.s - CROSSING_WIDTH / 2 - front
-            d = self.walker_d[k][f]
-            # waiting to step out (after the trigger) or still in the ego's half of the road
-            relevant = np.isfinite(self.ped_trigger[k]) and bool(np.any(d < 1.0))
+            d = self.walker_d[k][f_seen]
+            # once one has been seen stepping out, until all are seen out of the ego's half of the road
+            stepped = bool(np.any(d > np.array([w["d0"] for w in cr.walkers])))
+            relevant = stepped and bool(np.any(d < 1.0))
             if near_edge < 0.0 or not relevant:
                 continue
             if self.yield_[k] is None:
@@ -94,15 +99,21 @@ class ScenarioRunner:
         for k, car in enumerate(self.plan.stopped):
             obstacles.extend(self._stopped(k, car, ego, front, onc_s, onc_len, onc_v))
         for k in range(len(self.plan.cutins)):
-            gap = self._cut_in(k, f, t, front, ego.v)
+            gap = self._cut_in(k, f, t, seen, front, ego.v)
             if gap is not None:
                 obstacles.append(gap)
         return obstacles
 
-    def _walk(self, k: int, f: int, t: float, front: float) -> None:
+    def _walk(self, k: int, f: int, t: float, front: float, v: float) -> None:
         cr = self.plan.crossings[k]
-        if not np.isfinite(self.ped_trigger[k]) and front >= cr.s - CROSSING_WIDTH / 2 - cr.trigger:
-            self.ped_trigger[k] = t
+        near_edge = cr.s - CROSSING_WIDTH / 2 - front
+        if not np.isfinite(self.ped_trigger[k]) and near_edge <= cr.trigger:
+            # they step out only in front of a car that can still stop comfortably once its driver
+            # has seen them; otherwise they wait until it has gone by
+            first = min(w["delay"] for w in cr.walkers) if cr.walkers else 0.0
+            room = near_edge - 1.0 - v * (first + self.plan.reaction)
+            if _can_stop(v, room, STOP_COMFORT) or front - EGO_LENGTH > cr.s + CROSSING_WIDTH / 2:
+                self.ped_trigger[k] = t
         far = self.road.half_width + 1.0
         for j, w in enumerate(cr.walkers):
             walked = (
@@ -147,7 +158,9 @@ class ScenarioRunner:
         far = onc_s - onc_len / 2 - onc_v * need > zone_end + 10.0
         return bool(np.all(behind | far))
 
-    def _cut_in(self, k: int, f: int, t: float, front: float, ego_v: float) -> tuple[float, float] | None:
+    def _cut_in(
+        self, k: int, f: int, t: float, seen: float, front: float, ego_v: float
+    ) -> tuple[float, float] | None:
         car, st = self.plan.cutins[k], self.cut_state[k]
         length = car.size[0]
         gap = car.s - length / 2 - front
@@ -158,8 +171,9 @@ class ScenarioRunner:
             and not np.isfinite(st["t_go"])
             and t >= self.cut_trigger[k] + car.wait
         ):
-            # it pulls out once it has indicated long enough, if the ego leaves it room to
-            if gap >= 10.0 + ego_v:
+            # it pulls out once it has indicated long enough, if the ego leaves it room to (the ego
+            # keeps its speed for a reaction time before it answers)
+            if gap >= 10.0 + ego_v * (1.0 + self.plan.reaction):
                 st["t_go"] = t
             elif gap < 0.0 and not np.isfinite(st["t_cancel"]):
                 st["t_cancel"] = t
@@ -170,7 +184,8 @@ class ScenarioRunner:
             self.cut_d[k][f] = car.d_park + (-self.lane_width / 2 - car.d_park) * float(smoothstep(u))
             st["v"] = min(car.speed, st["v"] + car.accel * self.dt)
             st["s"] += st["v"] * self.dt
-            return (self.cut_s[k][f] - length / 2 - front, st["v"])
+            if seen >= st["t_go"]:  # the ego has taken in that it moves
+                return (self.cut_s[k][f] - length / 2 - front, st["v"])
         return None
 
     # -----------------------------------------------------------------------------------------

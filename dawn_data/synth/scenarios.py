@@ -14,11 +14,19 @@ world is exactly the plain one):
 * `cutin`: a car parked on the right shoulder indicates and pulls out into the ego lane when the
   ego is a random distance away; the ego then follows it.
 
-Every random quantity (where a log's sites are, the light phases, the trigger distances) is drawn
-from its own generator seeded by (seed, index), apart from the plain world's, so history and ego
-status cannot tell when an event comes: only the image can. Log i holds family i mod (k + 1) of
-the k switched on, the last being none (a plain log with its lead vehicle), at sites spaced along
-the road.
+Every random quantity (where a log's sites are, the light phases, the trigger distances, the
+driver's reaction time) is drawn from its own generator seeded by (seed, index), apart from the
+plain world's, so history and ego status cannot tell when an event comes: only the image can.
+Log i holds family i mod (k + 1) of the k switched on, the last being none (a plain log with its
+lead vehicle), at sites spaced along the road.
+
+The ego driver reacts to what a scenario shows after a reaction time (REACTION_S, drawn per log):
+it acts on a light's state, a pedestrian stepping out or a parked car pulling out as they were that
+long ago, as a human driver does. So the camera shows an event before the ego's own motion does;
+without it the ego's speed and acceleration would announce every event at the instant it happens.
+A car stopped in the lane is in view from far away and needs no such delay. Pedestrians step out
+only in front of a car that can still stop comfortably after that delay, and a parked car pulls out
+only when the ego, keeping its speed that long, leaves it room.
 
 `ScenarioRunner.families` labels each step with the family in play: the scenario site within
 FAMILY_RANGE_M ahead of the ego's front bumper, else `bend` when the road within that range bends
@@ -48,6 +56,7 @@ STANDOFF_M = 14.0  # the ego waits this far behind a stopped car, room to pull o
 SIGNAL_HEAD = (1.1, 3.2, 0.5)  # width, height, depth of the lamp housing, m: readable from 60 m at 256 px
 SIGNAL_HEAD_BOTTOM = 4.2  # m above the ground
 LAMP_SIZE = 0.85  # side of each lamp, m
+REACTION_S = (0.8, 1.5)  # range of the ego driver's perception-reaction time, s (drawn per log)
 
 
 def parse_scenarios(value: str | Iterable[str] | None) -> tuple[str, ...]:
@@ -128,6 +137,7 @@ class ScenarioPlan:
     """What one log's scenario is: its family and sites (empty for a plain log)."""
 
     family: str | None
+    reaction: float = 0.0  # the ego driver's reaction time to scenario events, s
     signals: list[Signal] = field(default_factory=list)
     crossings: list[Crossing] = field(default_factory=list)
     stopped: list[StoppedCar] = field(default_factory=list)
@@ -164,9 +174,11 @@ def plan_scenarios(
     # quarter of a corpus (its test split) holds them all; what happens when stays random
     options = [*families, None]
     family = options[index % len(options)]
-    plan = ScenarioPlan(family)
     if family is None:
-        return plan
+        return ScenarioPlan(None)
+    # its own generator, so that the sites are where they were before drivers had a reaction time
+    reaction = float(np.random.default_rng([0x5CE7_8EAC, seed, index]).uniform(*REACTION_S))
+    plan = ScenarioPlan(family, reaction)
     s = s_start + rng.uniform(35.0, 80.0)
     while s < s_start + reach:
         if family == "light":

@@ -291,6 +291,7 @@ class SynthLog:
     signals: list = field(default_factory=list)  # scenarios.Signal, states filled per step
     crossings: list = field(default_factory=list)  # scenarios.Crossing
     families: np.ndarray | None = None  # (N,) the family in play at every step; None without scenarios
+    reaction: float = 0.0  # s: the ego driver's reaction time to scenario events (scenarios.REACTION_S)
 
     @property
     def n(self) -> int:
@@ -754,6 +755,7 @@ def simulate_log(
         signals=plan.signals,
         crossings=plan.crossings,
         families=families_at,
+        reaction=plan.reaction,
     )
 
 

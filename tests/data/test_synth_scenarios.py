@@ -89,8 +89,10 @@ def test_the_ego_stops_before_a_red_light_and_goes_on_green():
                     while red < log.n and sig.states[red] == "red":  # this red phase
                         assert sig.s_line - (_along(log, red)[0] + EGO_LENGTH / 2) > 0
                         red += 1
-                    if later and later[0] + 25 < log.n:
-                        assert v[later[0] + 25] > 1.0
+                    # 2.5 s after the driver has taken in the green
+                    off = later[0] + 25 + round(log.reaction * log.hz) if later else log.n
+                    if off < log.n:
+                        assert v[off] > 1.0
                         goes += 1
                     break
     assert stops >= 3 and goes >= 1
@@ -252,3 +254,79 @@ def test_official_devkit_loads_a_scenario_corpus(tmp_path):
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
     assert out.returncode == 0, out.stderr
     assert out.stdout.split()[:2] == ["2", "24"] and "'human'" in out.stdout
+
+
+def _diverges(a, b) -> int | None:
+    """The first log step where two runs' ego tables differ, None if they never do."""
+    differ = np.flatnonzero(np.abs(a.ego - b.ego).max(axis=1) > 1e-9)
+    return int(differ[0]) if len(differ) else None
+
+
+def test_the_ego_reacts_to_a_light_change_only_after_its_reaction_time(monkeypatch):
+    """Cut the event off: the same log with its lights held green drives exactly as the real one
+    until one reaction time after the light first leaves green, so nothing in the ego's motion
+    shows the change before the camera has shown it that long."""
+    import dawn_data.synth.world as world
+
+    real_plan = world.plan_scenarios
+
+    def always_green(*args, **kwargs):
+        plan = real_plan(*args, **kwargs)
+        for sig in plan.signals:
+            sig.green, sig.red = 1e9, 0.0
+        return plan
+
+    checked = 0
+    for index in range(0, 100, 5):  # light logs: family index mod 5 == 0
+        log = simulate_log(5, index, SECONDS, 10.0, "all")
+        assert log.scenario == "light" and 0.8 <= log.reaction <= 1.5
+        with monkeypatch.context() as m:
+            m.setattr(world, "plan_scenarios", always_green)
+            green = simulate_log(5, index, SECONDS, 10.0, "all")
+        step = _diverges(log, green)
+        if step is None:  # it went through on green every time
+            continue
+        times = np.arange(-log.reaction, SECONDS, 0.01)
+        first_change = min(
+            (next((t for t in times if sig.state(t)[0] != "green"), math.inf) for sig in log.signals),
+            default=math.inf,
+        )
+        if first_change < 0.0:  # not green when the log starts: the driver saw it before
+            continue
+        assert step / log.hz > first_change + log.reaction - 1e-6
+        checked += 1
+    assert checked >= 3
+
+
+def test_the_ego_yields_only_after_it_has_seen_a_pedestrian_step_out(monkeypatch):
+    """The same log without pedestrians drives exactly as the real one until one reaction time after
+    the first pedestrian leaves the verge (the trigger alone, unseen, changes nothing)."""
+    import dawn_data.synth.world as world
+
+    real_plan = world.plan_scenarios
+
+    def nobody(*args, **kwargs):
+        plan = real_plan(*args, **kwargs)
+        for cr in plan.crossings:
+            cr.walkers = []
+        return plan
+
+    checked = 0
+    for index in range(1, 60, 5):  # pedestrian logs
+        log = simulate_log(5, index, SECONDS, 10.0, "all")
+        assert log.scenario == "pedestrian"
+        with monkeypatch.context() as m:
+            m.setattr(world, "plan_scenarios", nobody)
+            empty = simulate_log(5, index, SECONDS, 10.0, "all")
+        step = _diverges(log, empty)
+        if step is None:
+            continue
+        walkers = [t for t in log.tracks if t.role == "pedestrian"]
+        lateral = np.array([[log.road.project(t.states[i, :2])[1] for i in range(log.n)] for t in walkers])
+        moved = np.flatnonzero(np.abs(lateral - lateral[:, :1]).max(axis=0) > 1e-6)
+        assert len(moved)
+        # the sample before the first one that shows a pedestrian off the verge
+        stepped_out = (moved[0] - 1) / log.hz
+        assert step / log.hz > stepped_out + log.reaction - 1e-6
+        checked += 1
+    assert checked >= 3
