@@ -9,12 +9,15 @@ prints, for the held-out (test) windows of each scenario family and overall, bot
 error is, the information a planner can only get from the image.
 
     python benchmarks/vision_gap.py [--logs 40] [--seconds 20] [--seed 0] [--epochs 300]
-        [--ensemble N] [--dataset PATH [--future 12]]
+        [--ensemble N] [--dataset PATH [--future 12]] [--blank-images]
 
 `--ensemble N` trains each MLP with N seeds (seed, seed + 1, ...) and scores the mean of their plans,
 printing the single seeds' range beside it: how much of a gap is the MLPs' training noise.
 `--dataset` scores an existing converted scenario dataset instead of synthesising one (e.g.
 `demo_out/datasets/navsim`, indexed by `make demo` with 12 future frames: `--future 12`).
+`--blank-images` writes black camera frames instead of rendering them: neither MLP reads a pixel,
+so the figures are the same and a corpus ten times the demo's (`--logs 400`, where each family has
+80 logs instead of 8) takes minutes; the synthesis then runs in this one process.
 
 The issue's target: the gap is at least 30 % on the light, pedestrian and stopped families.
 """
@@ -31,7 +34,7 @@ import torch
 
 from dawn_data.convert import ConvertOptions, convert
 from dawn_data.dataset import Dataset, windows_filename
-from dawn_data.synth import get_writer
+from dawn_data.synth import get_writer, render
 from dawn_data.windows import build_index
 from dawn_model.eval.baselines import EgoStatusMLP, constant_velocity_scenes
 from dawn_model.eval.families import GAP_FAMILIES, family_groups, l2_at
@@ -39,6 +42,11 @@ from dawn_model.eval.privileged import PrivilegedMLP
 from dawn_model.eval.scenes import load_scenes
 
 HISTORY, FUTURE, POSES = 4, 8, 8  # 2 s of history, 4 s of future at 2 Hz (NAVSIM's horizon)
+
+
+def _blank(log, i: int, camera, yaw_offset: float = 0.0) -> np.ndarray:
+    """A black frame of the camera's size, in place of ``render.render``."""
+    return np.zeros((camera.height, camera.width, 3), dtype=np.uint8)
 
 
 def main() -> None:
@@ -57,8 +65,17 @@ def main() -> None:
         default=None,
         help="build the corpus here and keep it (reused when already there)",
     )
+    ap.add_argument(
+        "--blank-images",
+        action="store_true",
+        help="black camera frames instead of rendered ones (the MLPs read no pixels): large corpora fast",
+    )
     args = ap.parse_args()
     torch.set_num_threads(1)
+    synth_workers = args.workers
+    if args.blank_images:
+        render.render = _blank  # worker processes would import the real renderer: render here
+        synth_workers = 1
 
     with tempfile.TemporaryDirectory() as tmp_name:
         root = args.keep or Path(tmp_name)
@@ -73,7 +90,7 @@ def main() -> None:
                 seconds=args.seconds,
                 seed=args.seed,
                 scenarios="all",
-                workers=args.workers,
+                workers=synth_workers,
             )
         t1 = time.perf_counter()
         if not reuse:
@@ -101,6 +118,7 @@ def main() -> None:
         f"dataset {args.dataset}"
         if args.dataset is not None
         else f"{args.logs} NAVSIM logs of {args.seconds:g} s, seed {args.seed}, scenarios all"
+        + (", blank images" if args.blank_images else "")
     )
     each = f"mean plan of {args.ensemble} seeds per MLP" if args.ensemble > 1 else f"MLP seed {args.seed}"
     print(
