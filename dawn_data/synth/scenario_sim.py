@@ -52,6 +52,9 @@ class ScenarioRunner:
         self.ped_trigger = [math.nan] * len(plan.crossings)
         self.yield_ = [None] * len(plan.crossings)  # None undecided, True yields, False goes
         self.walker_d = [np.full((n_fine, len(c.walkers)), np.nan) for c in plan.crossings]
+        # per crossing: where its pedestrians wait, and how soon the first of them steps out
+        self.walker_d0 = [np.array([w["d0"] for w in c.walkers]) for c in plan.crossings]
+        self.first_delay = [min((w["delay"] for w in c.walkers), default=0.0) for c in plan.crossings]
         self.overtake = ["behind"] * len(plan.stopped)  # behind -> overtaking -> done
         self.cut_trigger = [math.nan] * len(plan.cutins)
         self.cut_s = [np.full(n_fine, c.s) for c in plan.cutins]
@@ -88,7 +91,7 @@ class ScenarioRunner:
             near_edge = cr.s - CROSSING_WIDTH / 2 - front
             d = self.walker_d[k][f_seen]
             # once one has been seen stepping out, until all are seen out of the ego's half of the road
-            stepped = bool(np.any(d > np.array([w["d0"] for w in cr.walkers])))
+            stepped = bool(np.any(d > self.walker_d0[k]))
             relevant = stepped and bool(np.any(d < 1.0))
             if near_edge < 0.0 or not relevant:
                 continue
@@ -110,8 +113,7 @@ class ScenarioRunner:
         if not np.isfinite(self.ped_trigger[k]) and near_edge <= cr.trigger:
             # they step out only in front of a car that can still stop comfortably once its driver
             # has seen them; otherwise they wait until it has gone by
-            first = min(w["delay"] for w in cr.walkers) if cr.walkers else 0.0
-            room = near_edge - 1.0 - v * (first + self.plan.reaction)
+            room = near_edge - 1.0 - v * (self.first_delay[k] + self.plan.reaction)
             if _can_stop(v, room, STOP_COMFORT) or front - EGO_LENGTH > cr.s + CROSSING_WIDTH / 2:
                 self.ped_trigger[k] = t
         far = self.road.half_width + 1.0
