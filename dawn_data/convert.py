@@ -137,7 +137,8 @@ def frame_rows(log_id: str, frames: list[FrameRecord], split: str) -> pa.Table:
             None
             if f.traffic_lights is None
             else [
-                {"id": x.id, "red": x.red, "stop_x": x.stop_x, "stop_y": x.stop_y} for x in f.traffic_lights
+                {"id": x.id, "red": x.red, "stop_x": x.stop_x, "stop_y": x.stop_y, "phase": x.phase}
+                for x in f.traffic_lights
             ]
             for f in frames
         ],

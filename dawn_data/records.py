@@ -33,6 +33,9 @@ class Agent:
     vy: float | None = None
 
 
+LIGHT_PHASES = ("green", "flashing", "amber", "red")  # TrafficLight.phase: a flashing green announces amber
+
+
 @dataclass(frozen=True)
 class TrafficLight:
     """One traffic light's state at a frame's timestamp, and where its stop line is (global frame)."""
@@ -41,6 +44,7 @@ class TrafficLight:
     red: bool  # NAVSIM's is_red: false is green or amber, which the source does not tell apart
     stop_x: float | None = None  # start of the controlled lane connector: the stop line, m
     stop_y: float | None = None
+    phase: str | None = None  # green, flashing, amber or red where the source tells them apart
 
 
 @dataclass(frozen=True)

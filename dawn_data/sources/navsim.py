@@ -33,7 +33,7 @@ from dawn_data.errors import DawnDataError
 from dawn_data.geometry import quaternion_wxyz_to_matrix, quaternion_wxyz_yaw, wrap_angle
 from dawn_data.jpeg import JpegImage, read_jpeg_size
 from dawn_data.kinematics import causal_ego_dynamics, seconds
-from dawn_data.records import Agent, Camera, FrameRecord, LogRecord, MapLayer, TrafficLight
+from dawn_data.records import LIGHT_PHASES, Agent, Camera, FrameRecord, LogRecord, MapLayer, TrafficLight
 from dawn_data.safe_pickle import load_pickle
 from dawn_data.sources.base import Source
 
@@ -224,10 +224,21 @@ def lane_connector_starts(path: str, mtime_ns: int, size: int) -> dict[str, tupl
 def _traffic_lights(
     f: dict, k: int, stop_lines: dict[str, tuple[float, float]], pkl: Path
 ) -> list[TrafficLight] | None:
-    """OpenScene `traffic_lights` [(lane connector id, is_red)] with each connector's stop line."""
+    """OpenScene `traffic_lights` [(lane connector id, is_red)] with each connector's stop line, and
+    each light's phase where the frame has `traffic_light_phases` [(lane connector id, phase)] (the
+    synthetic corpus' extension; OpenScene logs lack it)."""
     lights = f.get("traffic_lights")
     if lights is None:
         return None
+    phases = {}
+    for entry in f.get("traffic_light_phases") or []:
+        if not isinstance(entry, (tuple, list)) or len(entry) != 2 or entry[1] not in LIGHT_PHASES:
+            raise DawnDataError(
+                pkl,
+                f"frame {k} traffic_light_phases entry {entry!r} is not (lane_connector_id, phase) "
+                f"with phase one of {', '.join(LIGHT_PHASES)}",
+            )
+        phases[str(entry[0])] = str(entry[1])
     out = []
     for entry in lights:
         if not isinstance(entry, (tuple, list)) or len(entry) != 2:
@@ -236,7 +247,7 @@ def _traffic_lights(
             )
         key = str(entry[0])
         x, y = stop_lines.get(key, (None, None))
-        out.append(TrafficLight(id=key, red=bool(entry[1]), stop_x=x, stop_y=y))
+        out.append(TrafficLight(id=key, red=bool(entry[1]), stop_x=x, stop_y=y, phase=phases.get(key)))
     return out
 
 

@@ -179,8 +179,9 @@ def frame_dicts(
 
     `traffic_lights` lists (lane connector fid, is_red) for each of the log's signals, as OpenScene
     does (amber reads as not red: the format has no third state); `connector_ids` are the fids of
-    the log's signals in the map. A scenario corpus adds `scenario_type`, the family in play at
-    the frame (dawn_data.synth.scenarios), a key the devkit ignores.
+    the log's signals in the map. A scenario corpus adds keys the devkit ignores: `scenario_type`,
+    the family in play at the frame (dawn_data.synth.scenarios), and `traffic_light_phases`, the
+    phase each light shows beyond red / not red [(lane connector fid, green | flashing | amber | red)].
     """
     connector_ids = connector_ids or []
     steps = np.arange(0, log.n, FRAME_STRIDE)
@@ -228,6 +229,9 @@ def frame_dicts(
             "ego_dynamic_state": [vx, vy, ax, ay],
             "traffic_lights": [
                 (fid, bool(sig.states[i] == "red")) for fid, sig in zip(connector_ids, log.signals)
+            ],
+            "traffic_light_phases": [
+                (fid, str(sig.states[i])) for fid, sig in zip(connector_ids, log.signals)
             ],
             "driving_command": one_hot,
             "cams": cams,

@@ -588,7 +588,7 @@ def _draw_signal(img: np.ndarray, view: _View, log: SynthLog, sig, i: int) -> No
     s_cam_here, _ = road.project(view.pos[:2])
     if s_cam_here >= s_face:  # seen from behind: the lamps face the other way
         return
-    state = sig.states[i] if len(sig.states) > i else None
+    state = sig.lamps[i] if len(sig.lamps) > i else None
     for k, lamp in enumerate(("red", "amber", "green")):
         zc = top - (k + 0.5) * height / 3
         off, on = SIGNAL_LAMPS[lamp]

@@ -82,7 +82,7 @@ class ScenarioRunner:
                 continue
             key = (k, cycle)
             if key not in self.light_go:
-                limit = STOP_COMFORT if state == "amber" else STOP_HARD
+                limit = STOP_HARD if state == "red" else STOP_COMFORT
                 self.light_go[key] = not _can_stop(ego.v, dist - 0.5, limit)
             if not self.light_go[key]:
                 obstacles.append((dist - 1.0, 0.0))
@@ -262,6 +262,7 @@ class ScenarioRunner:
         t = np.arange(n) / hz
         for sig in self.plan.signals:
             sig.states = np.array([sig.state(float(x))[0] for x in t], dtype=object)
+            sig.lamps = np.array([sig.lamp(float(x)) for x in t], dtype=object)
 
     def families(self, sample: np.ndarray) -> np.ndarray:
         """(N,) the family in play at every log step (see dawn_data.synth.scenarios)."""

@@ -4,8 +4,10 @@ Four families, switched on per corpus (`simulate_log(..., scenarios=...)`; none 
 world is exactly the plain one):
 
 * `light`: signalised stop lines. A gantry over the ego lane carries a large three-lamp head
-  cycling green / amber / red with random durations and phase; the ego stops for red, and for
-  amber when it can do so comfortably, and goes on green.
+  cycling green / amber / red with random durations and phase; the last FLASH_S of every green
+  flashes (the green lamp blinks, as Austrian signals announce the amber), so the image shows a
+  green about to end. The ego stops for red, for a flashing green or amber when it can do so
+  comfortably, and goes on green.
 * `pedestrian`: zebra crossings; pedestrians waiting on the right verge step onto the crossing
   when the ego is a random distance away, and the ego yields until they have left its half of
   the road.
@@ -49,6 +51,8 @@ PEDESTRIAN_SIZE = (0.55, 0.65, 1.75)  # length (walking direction), width, heigh
 CROSSING_WIDTH = 4.0  # zebra crossing extent along the road, m
 BLINK_PERIOD = 0.8  # indicator / hazard lamp period, s (half on, half off)
 AMBER_S = 3.0
+FLASH_S = 3.0  # the last seconds of every green, when the green lamp blinks
+FLASH_PERIOD = 1.0  # s, dark for the first half: every 2 Hz frame pair shows the lamp on and off
 STOP_COMFORT = 3.5  # m/s^2: the ego stops for amber only if this deceleration suffices
 STOP_HARD = 6.0  # m/s^2: the hardest braking the ego plans for a red light or a pedestrian
 OVERTAKE_SPEED = 7.0  # m/s: the ego's speed cap while in the oncoming lane
@@ -85,21 +89,32 @@ class Signal:
     red: float
     offset: float  # seconds into the cycle at t = 0
     states: np.ndarray = field(default_factory=lambda: np.empty(0, dtype=object))  # (N,) per log step
+    lamps: np.ndarray = field(default_factory=lambda: np.empty(0, dtype=object))  # (N,) the lamp lit, or ''
 
     @property
     def period(self) -> float:
         return self.green + self.amber + self.red
 
     def state(self, t: float) -> tuple[str, int]:
-        """('green' | 'amber' | 'red', cycle number) at time t (s)."""
+        """(phase, cycle number) at time t (s); the phases are dawn_data.records.LIGHT_PHASES."""
         u = t + self.offset
         cycle = math.floor(u / self.period)
         phase = u - cycle * self.period
-        if phase < self.green:
+        if phase < self.green - FLASH_S:
             return "green", cycle
+        if phase < self.green:
+            return "flashing", cycle
         if phase < self.green + self.amber:
             return "amber", cycle
         return "red", cycle
+
+    def lamp(self, t: float) -> str:
+        """The lamp lit at time t: 'red', 'amber', 'green', or '' (a flashing green between flashes)."""
+        state, _ = self.state(t)
+        if state != "flashing":
+            return state
+        into = (t + self.offset) % self.period - (self.green - FLASH_S)
+        return "green" if (into / FLASH_PERIOD) % 1.0 >= 0.5 else ""
 
 
 @dataclass

@@ -13,7 +13,15 @@ import pytest
 
 from dawn_data.dataset import Dataset
 from dawn_data.synth import get_writer, render
-from dawn_data.synth.scenarios import CROSSING_WIDTH, FAMILIES, WINDOW_FAMILIES, parse_scenarios
+from dawn_data.synth.scenarios import (
+    CROSSING_WIDTH,
+    FAMILIES,
+    FLASH_S,
+    STOP_COMFORT,
+    WINDOW_FAMILIES,
+    Signal,
+    parse_scenarios,
+)
 from dawn_data.synth.world import EGO_LENGTH, simulate_log
 from tests.fixtures.data_cli import run
 
@@ -72,6 +80,47 @@ def test_scenarios_are_reproducible_and_vary_with_the_index():
     signals = [simulate_log(3, i, SECONDS, 10.0, "light").signals for i in range(6)]
     offsets = {round(s[0].offset, 6) for s in signals if s}
     assert len(offsets) >= 2  # light phases differ from log to log
+
+
+def test_a_green_flashes_before_it_ends():
+    sig = Signal(100.0, green=8.0, amber=3.0, red=6.0, offset=0.0)
+    t = np.arange(0.0, 17.0, 0.5) + 0.25  # 2 Hz frames between the phase changes
+    states = [sig.state(float(x))[0] for x in t]
+    assert states == ["green"] * 10 + ["flashing"] * 6 + ["amber"] * 6 + ["red"] * 12
+    assert FLASH_S == 3.0
+    lamps = [sig.lamp(float(x)) for x in t]
+    # steady green, then dark and lit in turn at 2 Hz: every pair of frames shows it blink
+    assert lamps[:10] == ["green"] * 10 and lamps[10:16] == ["", "green"] * 3
+    assert lamps[16:22] == ["amber"] * 6 and lamps[22:] == ["red"] * 12
+    assert sig.state(17.1) == ("green", 1)  # the next cycle
+
+
+def test_the_ego_stops_for_a_flashing_green_it_can_stop_for():
+    """Once the driver has taken in a flashing green it stops if it can do so comfortably: it
+    stays behind the line until the next green."""
+    checked = 0
+    for log in _logs("light", 30):
+        t = np.arange(log.n) / log.hz
+        for sig in log.signals:
+            for i in range(1, log.n):
+                if not (sig.states[i] == "flashing" and sig.states[i - 1] == "green"):
+                    continue
+                seen = i + int(math.ceil(log.reaction * log.hz))  # the driver has taken it in
+                if seen >= log.n:
+                    continue
+                dist = sig.s_line - (_along(log, seen)[0] + EGO_LENGTH / 2)
+                v = float(log.ego[seen, 4])
+                if not (5.0 < dist < 140.0 and v > 3.0 and v * v / (2.0 * (dist - 1.0)) < 0.8 * STOP_COMFORT):
+                    continue
+                # the next steady green after this cycle's red
+                red = next((j for j in range(i, log.n) if sig.states[j] == "red"), log.n)
+                again = next((j for j in range(red, log.n) if sig.states[j] == "green"), log.n)
+                for j in range(seen, again):
+                    assert sig.s_line - (_along(log, j)[0] + EGO_LENGTH / 2) > 0.0, (log.index, t[j])
+                if again < log.n:
+                    assert log.ego[seen:again, 4].min() < 0.3  # it came to a stop
+                checked += 1
+    assert checked >= 3
 
 
 def test_the_ego_stops_before_a_red_light_and_goes_on_green():
@@ -226,11 +275,13 @@ def test_navsim_records_the_lights_and_families_of_the_world(tmp_path):
     for k, row in enumerate(lights):
         i = 5 * k  # 2 Hz frames of the 10 Hz simulation
         assert [x["red"] for x in row] == [s.states[i] == "red" for s in log.signals]
+        assert [x["phase"] for x in row] == [s.states[i] for s in log.signals]
         for x, sig in zip(row, log.signals):
             stop = log.road.point(sig.s_line, -log.road.lane_width / 2)
             assert np.hypot(x["stop_x"] - stop[0], x["stop_y"] - stop[1]) < 1e-6
     assert frames["scenario"].to_list() == [str(f) for f in log.families[::5]]
     assert any(any(x["red"] for x in row) for row in lights)
+    assert {x["phase"] for row in lights for x in row} == {"green", "flashing", "amber", "red"}
 
 
 def test_cli_scenarios_option(tmp_path):
@@ -277,7 +328,7 @@ def test_the_ego_reacts_to_a_light_change_only_after_its_reaction_time(monkeypat
         return plan
 
     checked = 0
-    for index in range(0, 100, 5):  # light logs: family index mod 5 == 0
+    for index in range(0, 200, 5):  # light logs: family index mod 5 == 0
         log = simulate_log(5, index, SECONDS, 10.0, "all")
         assert log.scenario == "light" and 0.8 <= log.reaction <= 1.5
         with monkeypatch.context() as m:
