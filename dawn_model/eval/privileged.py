@@ -10,7 +10,8 @@ is the information a planner can only get from the camera; per scenario family i
 Features (`SCENARIO_FEATURES`, distances in metres along the anchor's x axis, capped at RANGE_M
 when nothing is there):
 
-* light: a stop line ahead is recorded, it is red, its distance;
+* light: a stop line ahead is recorded, it is red, flashing green or amber (the last two where the
+  source records the phase: the synthetic corpus does, OpenScene does not), its distance;
 * pedestrian: the nearest pedestrian ahead near the road, its distance, lateral offset and lateral
   velocity (walking towards the ego's path or away);
 * stopped: the nearest vehicle standing (< 0.5 m/s) in the ego's lane, its distance;
@@ -39,6 +40,8 @@ PEDESTRIAN_ROOTS = ("human", "pedestrian")
 SCENARIO_FEATURES = (
     "light_present",
     "light_red",
+    "light_flashing",
+    "light_amber",
     "light_distance",
     "pedestrian_present",
     "pedestrian_distance",
@@ -60,7 +63,15 @@ SCENARIO_FEATURES = (
 
 # fixed scales of the features (mean 0): a situation rare or absent in training (a pedestrian in a
 # small corpus) must not land hundreds of standard deviations out
-FEATURE_SCALES = {"present": 1.0, "red": 1.0, "distance": 25.0, "lateral": 5.0, "speed": 5.0}
+FEATURE_SCALES = {
+    "present": 1.0,
+    "red": 1.0,
+    "flashing": 1.0,
+    "amber": 1.0,
+    "distance": 25.0,
+    "lateral": 5.0,
+    "speed": 5.0,
+}
 
 
 def _scale(name: str) -> float:
@@ -85,7 +96,13 @@ def scenario_state(scene: Scene) -> np.ndarray:
     ahead = lights[(lights[:, 0] > 0.0) & (lights[:, 0] < RANGE_M) & (np.abs(lights[:, 1]) < 10.0)]
     if len(ahead):
         nearest = ahead[np.argmin(ahead[:, 0])]
-        f["light_present"], f["light_red"], f["light_distance"] = 1.0, float(nearest[2]), float(nearest[0])
+        f.update(
+            light_present=1.0,
+            light_red=float(nearest[2]),
+            light_flashing=float(nearest[3]),
+            light_amber=float(nearest[4]),
+            light_distance=float(nearest[0]),
+        )
 
     boxes = scene.agents[0]
     if len(boxes):

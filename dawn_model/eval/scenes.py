@@ -119,9 +119,10 @@ class Scene:
     route: np.ndarray  # (M, 3) recorded poses from the window's first frame to the end of the log
     speeds: np.ndarray  # (H + F,) recorded ego speed over the window's frames (m/s)
     family: str | None = None  # the anchor frame's scenario family (frames column `scenario`)
-    # (L, 3) the traffic lights the anchor frame records: stop line x, y (anchor frame; NaN where
-    # unknown) and red (1.0) or not (0.0)
-    lights: np.ndarray = field(default_factory=lambda: np.empty((0, 3)))
+    # (L, 5) the traffic lights the anchor frame records: stop line x, y (anchor frame; NaN where
+    # unknown), red (1.0) or not (0.0), and flashing green, amber (1.0 or 0.0; 0.0 where the source
+    # records no phase, as OpenScene)
+    lights: np.ndarray = field(default_factory=lambda: np.empty((0, 5)))
 
     def gt_trajectory(self, num_poses: int) -> np.ndarray:
         """The recorded future: (num_poses, 3) poses at dt steps."""
@@ -190,13 +191,17 @@ def _route(ego: np.ndarray, first: int, anchor: int) -> np.ndarray:
 
 
 def _lights_in_frame(lights: list | None, ox: float, oy: float, oyaw: float) -> np.ndarray:
-    """A frame's traffic_lights structs -> (L, 3) stop line x, y in the pose's frame and red."""
+    """A frame's traffic_lights structs -> (L, 5) stop line x, y in the pose's frame, red, flashing
+    green and amber (Scene.lights)."""
     if not lights:
-        return np.empty((0, 3))
+        return np.empty((0, 5))
     x = np.array([np.nan if v["stop_x"] is None else v["stop_x"] for v in lights], dtype=np.float64)
     y = np.array([np.nan if v["stop_y"] is None else v["stop_y"] for v in lights], dtype=np.float64)
     lx, ly = to_ego_frame(x, y, ox, oy, oyaw)
-    return np.stack([lx, ly, np.array([float(v["red"]) for v in lights])], axis=1)
+    red = [float(v["red"]) for v in lights]
+    flashing = [float(v.get("phase") == "flashing") for v in lights]
+    amber = [float(v.get("phase") == "amber") for v in lights]
+    return np.stack([lx, ly, np.array(red), np.array(flashing), np.array(amber)], axis=1)
 
 
 def scenes_from_log(

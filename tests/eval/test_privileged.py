@@ -45,7 +45,7 @@ def scene(speed: float, rows=(), lights=None, family=None, future_speed=None, wi
         route=np.zeros((1, 3)),
         speeds=np.full(12, speed),
         family=family,
-        lights=np.empty((0, 3)) if lights is None else np.asarray(lights, dtype=np.float64),
+        lights=np.empty((0, 5)) if lights is None else np.asarray(lights, dtype=np.float64),
     )
 
 
@@ -57,8 +57,12 @@ def test_scenario_state_reads_lights_pedestrians_and_vehicles_on_the_path():
         ("j", "vehicle.car", (25.0, -3.0, 0.3, 4.5, 1.9, 3.0, 1.0)),  # pulling out of the shoulder
         ("b", "vehicle.car", (-10.0, 0.0, 0.0, 4.5, 1.9, 0.0, 0.0)),  # behind: ignored
     ]
-    f = scenario_state(scene(8.0, rows, lights=[[55.0, -1.7, 1.0], [-5.0, -1.7, 0.0]]))
+    f = scenario_state(scene(8.0, rows, lights=[[55.0, -1.7, 1.0, 0.0, 0.0], [-5.0, -1.7, 0.0, 0.0, 1.0]]))
     assert f[F["light_present"]] == 1 and f[F["light_red"]] == 1 and f[F["light_distance"]] == 55.0
+    assert f[F["light_amber"]] == 0 and f[F["light_flashing"]] == 0  # the amber light is behind
+    flashing = scenario_state(scene(8.0, lights=[[40.0, -1.7, 0.0, 1.0, 0.0], [90.0, -1.7, 0.0, 0.0, 1.0]]))
+    assert flashing[F["light_flashing"]] == 1 and flashing[F["light_amber"]] == 0
+    assert flashing[F["light_red"]] == 0 and flashing[F["light_distance"]] == 40.0
     assert f[F["pedestrian_present"]] == 1 and f[F["pedestrian_distance"]] == 30.0
     assert f[F["pedestrian_lateral"]] == -4.0 and f[F["pedestrian_lateral_speed"]] == pytest.approx(1.4)
     assert f[F["stopped_present"]] == 1 and f[F["stopped_distance"]] == 45.0
@@ -80,7 +84,12 @@ def _light_scenes(n: int, seed: int) -> list[Scene]:
         red = bool(rng.random() < 0.5)
         v = float(rng.uniform(7.0, 9.0))
         out.append(
-            scene(v, lights=[[30.0, -1.7, float(red)]], future_speed=0.0 if red else v, wid=f"l{i}/00003")
+            scene(
+                v,
+                lights=[[30.0, -1.7, float(red), 0.0, 0.0]],
+                future_speed=0.0 if red else v,
+                wid=f"l{i}/00003",
+            )
         )
     return out
 
