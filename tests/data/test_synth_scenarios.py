@@ -95,6 +95,36 @@ def test_a_green_flashes_before_it_ends():
     assert sig.state(17.1) == ("green", 1)  # the next cycle
 
 
+def _lamp_pixels(img: np.ndarray) -> dict[str, int]:
+    """Pixels of a lit lamp's colour (render.SIGNAL_LAMPS, hazed a little) in a rendered frame."""
+    r, g, b = (img[..., k].astype(int) for k in range(3))
+    return {
+        "green": int(((g > 170) & (r < 140) & (b < 170)).sum()),
+        "red": int(((r > 170) & (g < 110)).sum()),
+    }
+
+
+def test_the_camera_shows_the_lamp_that_is_lit_and_a_flashing_green_blink():
+    """At 256x128 and 20-50 m the lit lamp is in the image, and a flashing green's dark half has
+    no lit green at all: what the image shows is the light's phase, frame by frame."""
+    cam = render.front_camera(256, 128)
+    seen = {"green": 0, "red": 0, "": 0}
+    for log in _logs("light", 10):
+        for sig in log.signals:
+            for i in range(0, log.n, 5):
+                dist = sig.s_line - (_along(log, i)[0] + EGO_LENGTH / 2)
+                lamp = str(sig.lamps[i])
+                if not 20.0 < dist < 50.0 or lamp not in seen:
+                    continue
+                pixels = _lamp_pixels(render.render(log, i, cam))
+                if lamp == "":
+                    assert pixels["green"] == 0, (log.index, i, pixels)
+                else:
+                    assert pixels[lamp] >= 5, (log.index, i, lamp, pixels)
+                seen[lamp] += 1
+    assert min(seen.values()) >= 3, seen
+
+
 def test_the_ego_stops_for_a_flashing_green_it_can_stop_for():
     """Once the driver has taken in a flashing green it stops if it can do so comfortably: it
     stays behind the line until the next green."""
