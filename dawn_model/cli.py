@@ -235,8 +235,15 @@ def eval_command(
         None, "--limit", min=1, help="Evaluate an even subset of this many windows."
     ),
     mlp_epochs: int = typer.Option(300, "--mlp-epochs", min=1, help="Training epochs of the ego-status MLP."),
+    mlp_seeds: int = typer.Option(
+        3,
+        "--mlp-seeds",
+        min=1,
+        help="Seeds of each MLP baseline (--seed, --seed + 1, ...), their plans averaged: one seed's "
+        "training noise is as large as the gaps the baselines measure on a small corpus.",
+    ),
     device: Optional[str] = typer.Option(None, "--device", help="cpu or cuda (default: GPU if any)."),
-    seed: int = typer.Option(0, "--seed", help="Seed of the diffusion noise and the MLP baseline."),
+    seed: int = typer.Option(0, "--seed", help="Seed of the diffusion noise and the first MLP baseline seed."),
     collision: str = typer.Option("geometric", "--collision", help=COLLISION_HELP),
     partial_futures: str = typer.Option("drop", "--partial-futures", help=PARTIAL_FUTURES_HELP),
 ) -> None:
@@ -285,7 +292,7 @@ def eval_command(
             # rollout then one plan makes no proposal).
             plans[PROPOSAL_LABEL] = plan_windows(model, z, c, seed=seed, rounds=0).trajectory
         step("planned")
-        plans.update(baselines(windows, protocol, epochs=mlp_epochs, seed=seed))
+        plans.update(baselines(windows, protocol, epochs=mlp_epochs, seed=seed, mlp_seeds=mlp_seeds))
         step("baselines")
         results = score_plans(protocol, plans, windows.scenes, **(metric_options if nuscenes else {}))
         step("scored")
@@ -299,6 +306,8 @@ def eval_command(
     notes = [
         f"{len(windows)} windows of splits {split} of {data}; checkpoint {ckpt_path}",
         "Latency: median ms to plan one window from its clip (encoder included), batch 1.",
+        f"MLP baselines: each the mean plan of {mlp_seeds} training seed{'s' if mlp_seeds > 1 else ''} "
+        f"({seed}..{seed + mlp_seeds - 1}).",
     ]
     report: dict = {
         "title": f"PDMS (re-implementation, NAVSIM v{NAVSIM_VERSION})",

@@ -22,7 +22,7 @@ from dawn_data.reader_pool import ReaderPool, read_frames
 from dawn_data.targets import window_targets
 from dawn_data.windows import GAP_FACTOR, find_windows, windows_for_log
 from dawn_model.dawn import DAWN
-from dawn_model.eval.baselines import baseline_predictions
+from dawn_model.eval.baselines import EgoStatusMLP, constant_velocity_scenes
 from dawn_model.eval.nuscenes_metrics import evaluate_nuscenes_modes
 from dawn_model.eval.pdms import evaluate_pdms
 from dawn_model.eval.scenes import Scene, load_scenes
@@ -283,19 +283,34 @@ def score(
     raise ValueError(f"unknown protocol {protocol!r}; use nuscenes or navsim")
 
 
-def baselines(data: EvalWindows, protocol: str, epochs: int = 300, seed: int = 0) -> dict[str, np.ndarray]:
+# seeds of each MLP baseline, their plans averaged: on a small corpus one seed against another moves
+# a family's L2@3s by tenths of a metre, as much as the effects the controls are read against
+MLP_SEEDS = 3
+
+
+def baselines(
+    data: EvalWindows, protocol: str, epochs: int = 300, seed: int = 0, mlp_seeds: int = MLP_SEEDS
+) -> dict[str, np.ndarray]:
     """Constant velocity and the ego-status MLP (trained on the dataset's train windows); with
-    scenario families in the windows (a scenario corpus) the privileged MLP as well."""
+    scenario families in the windows (a scenario corpus) the privileged MLP as well. Each MLP is
+    trained with seeds seed .. seed + mlp_seeds - 1 and its plan is the mean of theirs."""
     if not data.train_scenes:
         raise DawnDataError(data.dataset.root, "no train windows to fit the ego-status MLP on")
-    preds = baseline_predictions(
-        data.train_scenes, data.scenes, PROTOCOL_POSES["navsim"], epochs=epochs, seed=seed
-    )
-    out = {METHOD_CV: preds["constant velocity"], METHOD_MLP: preds["ego-status MLP"]}
+    if mlp_seeds < 1:
+        raise ValueError(f"mlp_seeds = {mlp_seeds} must be >= 1")
+    seeds = range(seed, seed + mlp_seeds)
+    poses, history = PROTOCOL_POSES["navsim"], len(data.train_scenes[0].history)
+    mlps: dict[str, type[EgoStatusMLP]] = {METHOD_MLP: EgoStatusMLP}
     if any(s.family is not None for s in data.scenes):
         from dawn_model.eval.privileged import PrivilegedMLP
 
-        mlp = PrivilegedMLP(PROTOCOL_POSES["navsim"], history=len(data.train_scenes[0].history), seed=seed)
-        mlp.fit(data.train_scenes, epochs=epochs)
-        out[METHOD_PRIVILEGED] = mlp.predict(data.scenes)
+        mlps[METHOD_PRIVILEGED] = PrivilegedMLP
+    out = {METHOD_CV: constant_velocity_scenes(data.scenes, poses)}
+    for name, cls in mlps.items():
+        plans = []
+        for s in seeds:
+            mlp = cls(poses, history=history, seed=s)
+            mlp.fit(data.train_scenes, epochs=epochs)
+            plans.append(mlp.predict(data.scenes))
+        out[name] = np.mean(plans, axis=0)
     return out

@@ -349,16 +349,21 @@ class TrainedAblation:
         return row
 
     def controls(self) -> dict[str, dict[str, float]]:
-        from dawn_model.evaluate import baselines, eval_windows, load_dawn, score
+        from dawn_model.evaluate import MLP_SEEDS, baselines, eval_windows, load_dawn, score
 
         path = self.out / "scores" / "controls.json"
         old = _read_json(path)
-        if old is not None and old.get("windows") == self._eval_id and old.get("seed") == self.seed:
+        if (
+            old is not None
+            and old.get("windows") == self._eval_id
+            and old.get("seed") == self.seed
+            and old.get("mlp_seeds") == MLP_SEEDS
+        ):
             return old["rows"]
         model, _ = load_dawn(self._dir(self.runs[0]), self._torch_device())
         data = eval_windows(Dataset(self.data), model, self.splits, self.limit, with_train=True)
         rows = score(self.protocol, baselines(data, self.protocol, seed=self.seed), data.scenes)
-        _write_json(path, {"windows": self._eval_id, "seed": self.seed, "rows": rows})
+        _write_json(path, {"windows": self._eval_id, "seed": self.seed, "mlp_seeds": MLP_SEEDS, "rows": rows})
         return rows
 
     def _torch_device(self):

@@ -163,3 +163,26 @@ def test_report_writes_json_and_markdown(tmp_path):
     report.write_report({"a": {"x": 1.0}}, tmp_path / "tables" / "navsim.json")  # replaces both, atomically
     assert json.loads(jpath.read_text())["results"] == {"a": {"x": 1.0}}
     assert sorted(p.name for p in (tmp_path / "tables").iterdir()) == ["navsim.json", "navsim.md"]
+
+
+def test_evaluation_baselines_average_the_plans_of_their_mlp_seeds(scenes):
+    """`evaluate.baselines` with mlp_seeds = 2 is the mean of the MLPs trained with seeds 3 and 4,
+    and differs from either alone (the seeds do train different networks)."""
+    from types import SimpleNamespace
+
+    from dawn_model.evaluate import METHOD_CV, METHOD_MLP, PROTOCOL_POSES
+    from dawn_model.evaluate import baselines as evaluation_baselines
+
+    data = SimpleNamespace(train_scenes=scenes, scenes=scenes[::4], dataset=None)
+    out = evaluation_baselines(data, "navsim", epochs=20, seed=3, mlp_seeds=2)
+    poses = PROTOCOL_POSES["navsim"]
+    single = []
+    for s in (3, 4):
+        mlp = baselines.EgoStatusMLP(poses, history=len(scenes[0].history), seed=s)
+        mlp.fit(scenes, epochs=20)
+        single.append(mlp.predict(data.scenes))
+    np.testing.assert_allclose(out[METHOD_MLP], (single[0] + single[1]) / 2, rtol=1e-6, atol=1e-6)
+    assert np.abs(single[0] - single[1]).max() > 1e-3
+    np.testing.assert_array_equal(out[METHOD_CV], baselines.constant_velocity_scenes(data.scenes, poses))
+    with pytest.raises(ValueError, match="mlp_seeds"):
+        evaluation_baselines(data, "navsim", epochs=1, mlp_seeds=0)
