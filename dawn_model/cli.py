@@ -243,7 +243,7 @@ def eval_command(
         "training noise is as large as the gaps the baselines measure on a small corpus.",
     ),
     device: Optional[str] = typer.Option(None, "--device", help="cpu or cuda (default: GPU if any)."),
-    seed: int = typer.Option(0, "--seed", help="Seed of the diffusion noise and the first MLP baseline seed."),
+    seed: int = typer.Option(0, "--seed", help="Seed of the diffusion noise and the first MLP seed."),
     collision: str = typer.Option("geometric", "--collision", help=COLLISION_HELP),
     partial_futures: str = typer.Option("drop", "--partial-futures", help=PARTIAL_FUTURES_HELP),
 ) -> None:
