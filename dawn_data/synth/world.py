@@ -710,13 +710,19 @@ def simulate_log(
         v = causal_derivative(np.arange(len(pose)) * dt, pose[:, :2])  # velocity from the past only
         return np.concatenate([pose[sample, :2], _wrap(pose[sample, 2:3]), v[sample]], -1)
 
+    t_fine = np.arange(n_fine) * dt
+
+    def speed_of(s: np.ndarray) -> np.ndarray:  # (F,) fine position along the road -> speed, from the past
+        return causal_derivative(t_fine, s, order=1)  # NaN at the first fine steps, before the log starts
+
     def brake_from(speed: np.ndarray) -> np.ndarray:  # (F,) fine speed -> (N,) brake lights on
-        return ((np.gradient(speed, dt) < -0.8) | (speed < 0.3))[sample]
+        decel = causal_derivative(t_fine, speed, order=1)  # a lamp at t reads nothing after t
+        return ((decel < -0.8) | (speed < 0.3))[sample]
 
     tracks: list[Track] = []
     if lead is not None:
         pose = _follow_road(road, lead_fine, ego.d_lane)
-        brake = brake_from(np.gradient(lead_fine, dt))
+        brake = brake_from(speed_of(lead_fine))
         tracks.append(Track(lead_id, lead.category, "lead", *lead.size, states_from(pose), brake, lead.color))
     for j, (cat, size) in enumerate(onc_meta):
         s_j = onc_fine[:, j]
@@ -725,7 +731,7 @@ def simulate_log(
             continue
         states = states_from(_follow_road(road, s_j, lane_w / 2, reverse=True))
         states[~on_road] = np.nan
-        brake = brake_from(-np.gradient(s_j, dt)) & on_road
+        brake = brake_from(-speed_of(s_j)) & on_road
         tracks.append(Track(new_id(), cat, "oncoming", *size, states, brake, _paint(rng)))
     tracks.extend(_parked_cars(rng, road, n, new_id))
     families_at = None
