@@ -22,7 +22,7 @@ from dawn_data.reader_pool import ReaderPool, read_frames
 from dawn_data.targets import window_targets
 from dawn_data.windows import GAP_FACTOR, find_windows, windows_for_log
 from dawn_model.dawn import DAWN
-from dawn_model.eval.baselines import EgoStatusMLP, constant_velocity_scenes
+from dawn_model.eval.baselines import EgoStatusMLP, constant_velocity_scenes, mean_mlp_plan
 from dawn_model.eval.nuscenes_metrics import evaluate_nuscenes_modes
 from dawn_model.eval.pdms import evaluate_pdms
 from dawn_model.eval.scenes import Scene, load_scenes
@@ -298,8 +298,7 @@ def baselines(
         raise DawnDataError(data.dataset.root, "no train windows to fit the ego-status MLP on")
     if mlp_seeds < 1:
         raise ValueError(f"mlp_seeds = {mlp_seeds} must be >= 1")
-    seeds = range(seed, seed + mlp_seeds)
-    poses, history = PROTOCOL_POSES["navsim"], len(data.train_scenes[0].history)
+    seeds, poses = range(seed, seed + mlp_seeds), PROTOCOL_POSES["navsim"]
     mlps: dict[str, type[EgoStatusMLP]] = {METHOD_MLP: EgoStatusMLP}
     if any(s.family is not None for s in data.scenes):
         from dawn_model.eval.privileged import PrivilegedMLP
@@ -307,10 +306,5 @@ def baselines(
         mlps[METHOD_PRIVILEGED] = PrivilegedMLP
     out = {METHOD_CV: constant_velocity_scenes(data.scenes, poses)}
     for name, cls in mlps.items():
-        plans = []
-        for s in seeds:
-            mlp = cls(poses, history=history, seed=s)
-            mlp.fit(data.train_scenes, epochs=epochs)
-            plans.append(mlp.predict(data.scenes))
-        out[name] = np.mean(plans, axis=0)
+        out[name] = mean_mlp_plan(cls, data.train_scenes, data.scenes, poses, epochs, seeds)
     return out

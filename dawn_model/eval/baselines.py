@@ -206,13 +206,28 @@ class EgoStatusMLP:
         return model
 
 
+def mean_mlp_plan(
+    cls: type[EgoStatusMLP],
+    train: Sequence[Scene],
+    evaluate: Sequence[Scene],
+    num_poses: int,
+    epochs: int = 300,
+    seeds: Sequence[int] = (0,),
+) -> np.ndarray:
+    """(B, num_poses, 3) the mean plan for `evaluate` of `cls` trained on `train` once per seed."""
+    plans = []
+    for seed in seeds:
+        mlp = cls(num_poses, history=len(train[0].history), seed=seed)
+        mlp.fit(train, epochs=epochs)
+        plans.append(mlp.predict(evaluate))
+    return np.mean(plans, axis=0)
+
+
 def baseline_predictions(
     train: Sequence[Scene], evaluate: Sequence[Scene], num_poses: int, epochs: int = 300, seed: int = 0
 ) -> dict[str, np.ndarray]:
     """Both baselines' plans for `evaluate`, the MLP trained on `train`: name -> (B, num_poses, 3)."""
-    mlp = EgoStatusMLP(num_poses, history=len(train[0].history), seed=seed)
-    mlp.fit(train, epochs=epochs)
     return {
         "constant velocity": constant_velocity_scenes(evaluate, num_poses),
-        "ego-status MLP": mlp.predict(evaluate),
+        "ego-status MLP": mean_mlp_plan(EgoStatusMLP, train, evaluate, num_poses, epochs, (seed,)),
     }
