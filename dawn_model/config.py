@@ -55,6 +55,9 @@ class ResamplerConfig:
     mlp_ratio: float = 4.0
     latent_dim: int = 1024  # width of the latent tokens z handed to the predictor and denoiser
     aux_planner: bool = True  # the stage-2 auxiliary diffusion planner head (same config as the denoiser)
+    # whether that planner reads the ego status beside z and the command; False hands it the status as
+    # unknown, so the trajectory it is trained on can only come from the image, through z
+    aux_ego_status: bool = True
     # False: no resampler; the planner reads the dense encoder tokens and makes the proposal only (the
     # seed's "backbone only" ablation row; rolling the world out over every dense token is not offered)
     enabled: bool = True

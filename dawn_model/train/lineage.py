@@ -38,7 +38,7 @@ _NOT_WEIGHTS = {
     "encoder": ("checkpointing",),
     "predictor": ("checkpointing",),
     "denoiser": ("refine_start",),
-    "resampler": ("aux_planner", "decoder_layers"),
+    "resampler": ("aux_planner", "aux_ego_status", "decoder_layers"),
 }
 
 

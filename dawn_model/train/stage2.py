@@ -67,12 +67,20 @@ class ResamplerObjective(nn.Module):
         """dense (B, N, D_enc) encoder tokens; the auxiliary planner needs ego_status, command, trajectory."""
         m, lcfg = self.model, self.model.cfg.loss
         z = m.resampler.encode(dense)  # (B, Nz, D)
-        rec = reconstruction_loss(self.decoder(z), dense.detach(), lcfg.reconstruction_distance)
-        out = {"reconstruction": rec}
+        target = dense.detach()
+        rec = reconstruction_loss(self.decoder(z), target, lcfg.reconstruction_distance)
+        with torch.no_grad():
+            # the control: every window reconstructed as the batch's mean window, what a decoder that
+            # ignores z reaches; reconstruction at this level means z carries nothing of the image
+            mean_window = target.mean(dim=0, keepdim=True).expand_as(target)
+            baseline = reconstruction_loss(mean_window, target, lcfg.reconstruction_distance)
+        out = {"reconstruction": rec, "reconstruction_mean_baseline": baseline}
         total = lcfg.reconstruction * rec
         if self.aux_denoiser is not None and trajectory is not None:
             if ego_status is None or command is None:
                 raise ValueError("the auxiliary planner needs ego_status and command")
+            if not m.cfg.resampler.aux_ego_status:
+                ego_status = torch.full_like(ego_status, float("nan"))  # read as unknown
             c = m.conditioning(ego_status, command)
             gt = PlanningTargets(m, trajectory, mask)
             kv = self.aux_denoiser.project_memory(self.aux_denoiser.memory(c, context=z))

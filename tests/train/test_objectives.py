@@ -149,6 +149,44 @@ def test_stage2_objective_trains_resampler_decoder_and_aux_planner() -> None:
     assert model.denoiser.q_prop.grad is None  # the main planner is not part of stage 2
 
 
+def test_stage2_reports_the_mean_window_control() -> None:
+    """Beside the reconstruction, stage 2 logs what reconstructing every window as the batch's mean window
+    scores: the level at which z carries nothing of the image."""
+    model = tiny_model().train()
+    x = inputs(model, batch=3)
+    dense = model.encoder(x["video"]).detach()
+    out = ResamplerObjective(model)(dense=dense)
+    expected = ((dense - dense.mean(dim=0, keepdim=True)) ** 2).mean()
+    torch.testing.assert_close(out["reconstruction_mean_baseline"], expected)
+    assert not out["reconstruction_mean_baseline"].requires_grad
+    # a decoder that ignores z and outputs the batch mean scores exactly the control
+    mean_window = dense.mean(dim=0, keepdim=True).expand_as(dense)
+    with torch.no_grad():
+        objective = ResamplerObjective(model)
+        objective.decoder.forward = lambda z: mean_window  # type: ignore[method-assign]
+        torch.testing.assert_close(objective(dense=dense)["reconstruction"], expected)
+
+
+@pytest.mark.parametrize("reads_status", [True, False])
+def test_stage2_aux_planner_reads_the_ego_status_only_when_asked(reads_status: bool) -> None:
+    """aux_ego_status = false hands the auxiliary planner the status as unknown, so its loss cannot depend
+    on the status and the plan it is trained towards must come through z."""
+    model = tiny_model(resampler={"aux_ego_status": reads_status}).train()
+    x = inputs(model)
+    dense = model.encoder(x["video"]).detach()
+    objective = ResamplerObjective(model)
+    with torch.no_grad():  # open the fresh auxiliary planner's zero-initialised gates and head
+        for p in (*objective.aux_denoiser.parameters(), *objective.aux_head.parameters()):
+            p.add_(torch.randn_like(p) * 0.1)
+    losses = []
+    for status in (x["ego_status"], x["ego_status"] + 5.0):
+        torch.manual_seed(0)  # the same noise and timesteps for both statuses
+        out = objective(dense=dense, ego_status=status, command=x["command"], trajectory=x["trajectory"])
+        losses.append(float(out["aux_planning"].detach()))
+    assert all(map(torch.isfinite, map(torch.tensor, losses)))
+    assert (losses[0] != losses[1]) == reads_status
+
+
 def test_tiny_model_overfits_one_batch() -> None:
     """From random clips to their random trajectories, end to end through the encoder, in seconds."""
     model = tiny_model(perturb=False, interaction={"train_rounds": 1, "horizon_s": 1.0, "rounds": 1})
