@@ -12,6 +12,8 @@ from dawn_model.train.logging import METRICS_FILE, read_metrics
 
 # per-step keys that are not losses
 NOT_LOSSES = {"step", "epoch", "lr", "momentum", "samples_per_s", "step_time_s", "grad_norm"}
+# a loss's control (LOSS + CONTROL, e.g. stage 2's reconstruction_mean_baseline) is drawn in LOSS's panel
+CONTROL = "_mean_baseline"
 
 
 def smooth(values: np.ndarray, window: int) -> np.ndarray:
@@ -52,7 +54,9 @@ def plot_run(run: str | Path, out: str | Path | None = None, smoothing: int = 0)
     series = loss_series(run)
     records = read_metrics(run)
     lr = [(r["step"], r["lr"]) for r in records if "lr" in r]
-    names = ["loss"] + [n for n in series if n != "loss"] if "loss" in series else list(series)
+    controls = {n[: -len(CONTROL)]: n for n in series if n.endswith(CONTROL) and n[: -len(CONTROL)] in series}
+    names = [n for n in series if n not in controls.values()]
+    names = ["loss"] + [n for n in names if n != "loss"] if "loss" in names else names
     panels = len(names) + (1 if lr else 0)
     cols = min(3, panels)
     rows = math.ceil(panels / cols)
@@ -63,6 +67,11 @@ def plot_run(run: str | Path, out: str | Path | None = None, smoothing: int = 0)
         ax.plot(steps, values, color="0.75", linewidth=0.8, label="per step")
         if window > 1:
             ax.plot(steps, smooth(values, window), color="C0", linewidth=1.5, label=f"mean of {window}")
+        if name in controls:  # what the loss is when the model ignores its input
+            c_steps, c_values = series[controls[name]]
+            control = smooth(c_values, window)
+            ax.plot(c_steps, control, "--", color="C3", linewidth=1.2, label="batch-mean control")
+        if window > 1 or name in controls:
             ax.legend(fontsize=7)
         ax.set_title(name, fontsize=10)
         ax.set_xlabel("step", fontsize=8)

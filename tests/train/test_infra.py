@@ -252,6 +252,30 @@ def test_metrics_file_truncates_on_resume_and_plots(tmp_path):
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and png.stat().st_size > 5000
 
 
+def test_plot_run_draws_a_control_in_its_loss_panel(tmp_path):
+    import matplotlib.pyplot as plt
+
+    log = MetricsLogger(tmp_path, total_steps=4, start_step=0, samples_per_step=4, tensorboard=False)
+    for step in range(4):
+        rec = {"reconstruction": 0.3 - 0.05 * step, "reconstruction_mean_baseline": 0.28}
+        log.log(step, {"loss": 1.0, **rec})
+    log.close()
+    drawn = {}
+    savefig = plt.Figure.savefig
+
+    def spy(fig, *args, **kwargs):
+        drawn.update({ax.get_title(): [line.get_label() for line in ax.get_lines()] for ax in fig.axes})
+        return savefig(fig, *args, **kwargs)
+
+    plt.Figure.savefig = spy
+    try:
+        plot_run(tmp_path)
+    finally:
+        plt.Figure.savefig = savefig
+    assert "reconstruction_mean_baseline" not in drawn  # no panel of its own
+    assert "batch-mean control" in drawn["reconstruction"]
+
+
 def test_tensorboard_scalars_are_written_when_tensorboard_is_installed(tmp_path, monkeypatch):
     import sys
     import types
