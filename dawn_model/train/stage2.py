@@ -20,13 +20,29 @@ from torch import Tensor, nn
 from dawn_model.config import ModelConfig, PipelineConfig
 from dawn_model.dawn import DAWN
 from dawn_model.ema import ema_update
-from dawn_model.losses import reconstruction_loss
+from dawn_model.losses import Distance, reconstruction_loss
 from dawn_model.modules.action_head import ActionHead
 from dawn_model.modules.denoiser import PROPOSAL, ActionDenoiser
 from dawn_model.modules.resampler import ResamplerDecoder
 from dawn_model.train.latent_stage import LatentStageTask
 from dawn_model.train.lineage import freeze_all_but, prefixed, teacher_from
 from dawn_model.train.planning import PlanningTargets, denoise_step
+
+
+def mean_window_control(dense: Tensor, kind: Distance) -> Tensor:
+    """The control of the reconstruction: the loss of a decoder that ignores z and writes the corpus's
+    mean window, estimated from a batch of dense tokens (B, N, D), B >= 2. Reconstruction at this level
+    means z carries nothing of the image.
+
+    Against the batch's own mean every deviation shrinks by (B - 1) / B, since the mean contains the
+    window; the estimate undoes that: B / (B - 1) for the squared error (unbiased), its square root for
+    the L1 distances (unbiased for Gaussian deviations)."""
+    b = dense.shape[0]
+    if b < 2:
+        return dense.new_tensor(float("nan"))
+    mean_window = dense.mean(dim=0, keepdim=True).expand_as(dense)
+    shrink = b / (b - 1)
+    return reconstruction_loss(mean_window, dense, kind) * (shrink if kind == "mse" else shrink**0.5)
 
 
 class ResamplerObjective(nn.Module):
@@ -70,10 +86,7 @@ class ResamplerObjective(nn.Module):
         target = dense.detach()
         rec = reconstruction_loss(self.decoder(z), target, lcfg.reconstruction_distance)
         with torch.no_grad():
-            # the control: every window reconstructed as the batch's mean window, what a decoder that
-            # ignores z reaches; reconstruction at this level means z carries nothing of the image
-            mean_window = target.mean(dim=0, keepdim=True).expand_as(target)
-            baseline = reconstruction_loss(mean_window, target, lcfg.reconstruction_distance)
+            baseline = mean_window_control(target, lcfg.reconstruction_distance)
         out = {"reconstruction": rec, "reconstruction_mean_baseline": baseline}
         total = lcfg.reconstruction * rec
         if self.aux_denoiser is not None and trajectory is not None:

@@ -7,8 +7,9 @@ from collections.abc import Iterator
 import pytest
 import torch
 
+from dawn_model.losses import reconstruction_loss
 from dawn_model.modules.denoiser import PROPOSAL
-from dawn_model.train.stage2 import ResamplerObjective
+from dawn_model.train.stage2 import ResamplerObjective, mean_window_control
 from dawn_model.train.stage3 import WorldObjective
 from dawn_model.train.stage4 import JointObjective
 from tests.fixtures.model_support import inputs, one_torch_thread, tiny_model
@@ -150,21 +151,30 @@ def test_stage2_objective_trains_resampler_decoder_and_aux_planner() -> None:
 
 
 def test_stage2_reports_the_mean_window_control() -> None:
-    """Beside the reconstruction, stage 2 logs what reconstructing every window as the batch's mean window
-    scores: the level at which z carries nothing of the image."""
+    """Beside the reconstruction, stage 2 logs the loss of a decoder that ignores z and writes the mean
+    window: the level at which z carries nothing of the image."""
     model = tiny_model().train()
     x = inputs(model, batch=3)
     dense = model.encoder(x["video"]).detach()
     out = ResamplerObjective(model)(dense=dense)
-    expected = ((dense - dense.mean(dim=0, keepdim=True)) ** 2).mean()
+    expected = ((dense - dense.mean(dim=0, keepdim=True)) ** 2).mean() * 3 / 2
     torch.testing.assert_close(out["reconstruction_mean_baseline"], expected)
     assert not out["reconstruction_mean_baseline"].requires_grad
-    # a decoder that ignores z and outputs the batch mean scores exactly the control
-    mean_window = dense.mean(dim=0, keepdim=True).expand_as(dense)
-    with torch.no_grad():
-        objective = ResamplerObjective(model)
-        objective.decoder.forward = lambda z: mean_window  # type: ignore[method-assign]
-        torch.testing.assert_close(objective(dense=dense)["reconstruction"], expected)
+    assert torch.isnan(mean_window_control(dense[:1], "mse"))  # one window has no mean to be told from
+
+
+@pytest.mark.parametrize("kind", ["mse", "l1"])
+def test_mean_window_control_is_what_writing_the_true_mean_scores(kind: str) -> None:
+    """Averaged over batches of 8 windows, the control equals the loss of the decoder that writes the
+    distribution's true mean window (the batch's own mean, which holds the window, scores less)."""
+    g = torch.Generator().manual_seed(0)
+    mean = torch.randn(1, 5, 4, generator=g)
+    batches = mean + 0.7 * torch.randn(400, 8, 5, 4, generator=g)
+    control = torch.stack([mean_window_control(b, kind) for b in batches]).mean()
+    true_mean = torch.stack([reconstruction_loss(mean.expand_as(b), b, kind) for b in batches]).mean()
+    own = torch.stack([reconstruction_loss(b.mean(0, keepdim=True).expand_as(b), b, kind) for b in batches])
+    assert float(control) == pytest.approx(float(true_mean), rel=0.02)
+    assert float(own.mean()) < 0.95 * float(true_mean)
 
 
 @pytest.mark.parametrize("reads_status", [True, False])
