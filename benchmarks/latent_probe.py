@@ -27,7 +27,10 @@ only what the anchor may know. Inputs, each probed alone:
 * `NAME, reader` (each cache, `--reader-epochs`): the same kind of learned reader on the cache's tokens,
   an MLP on every token with its place, then the maximum over tokens. A linear probe of a few principal
   components can miss a fact that a few tokens hold; this reader cannot miss it for that reason, so a
-  cache that fails both does not carry the fact in a form a small network finds.
+  cache that fails both does not carry the fact in a form a small network finds. Tokens are
+  standardised per channel over all windows first (no label read);
+* `ego status, reader` and `ego + z, reader`: an MLP of the same width on the ego status alone, and
+  beside the reader of z: whether z tells a learned planner anything the ego's motion does not.
 
 Every window is scored by a probe that never saw its log: 5 folds of whole logs over every split
 (the caches' encoder and resampler were trained without these labels, so their test logs may train a
