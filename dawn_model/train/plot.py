@@ -70,7 +70,7 @@ def plot_run(run: str | Path, out: str | Path | None = None, smoothing: int = 0)
         if name in controls:  # what the loss is when the model ignores its input
             c_steps, c_values = series[controls[name]]
             control = smooth(c_values, window)
-            ax.plot(c_steps, control, "--", color="C3", linewidth=1.2, label="batch-mean control")
+            ax.plot(c_steps, control, "--", color="C3", linewidth=1.2, label="mean-window control")
         if window > 1 or name in controls:
             ax.legend(fontsize=7)
         ax.set_title(name, fontsize=10)

@@ -273,7 +273,7 @@ def test_plot_run_draws_a_control_in_its_loss_panel(tmp_path):
     finally:
         plt.Figure.savefig = savefig
     assert "reconstruction_mean_baseline" not in drawn  # no panel of its own
-    assert "batch-mean control" in drawn["reconstruction"]
+    assert "mean-window control" in drawn["reconstruction"]
 
 
 def test_tensorboard_scalars_are_written_when_tensorboard_is_installed(tmp_path, monkeypatch):
