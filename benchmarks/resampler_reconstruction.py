@@ -25,13 +25,13 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from safetensors.torch import load_file
 
 from dawn_data.dataset import Dataset
 from dawn_data.latent_cache import LatentCache
 from dawn_data.windows import find_windows
-from dawn_model.modules.resampler import ResamplerDecoder
 from dawn_model.serialization import load_model
+from dawn_model.train.checkpoint import EXTRA_FILE, MODEL_FILE, read_tensors, resolve_checkpoint
+from dawn_model.train.stage2 import ResamplerObjective
 
 PCA_CODES = (16, 64, 256)
 
@@ -49,7 +49,7 @@ def _top_share(x: np.ndarray) -> float:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--run", type=Path, required=True, help="a stage-2 run (its final/ checkpoint is scored)")
+    ap.add_argument("--run", type=Path, required=True, help="a stage-2 run or one of its checkpoints")
     ap.add_argument("--encoder-cache", type=Path, required=True, help="the encoder-level latent cache")
     ap.add_argument("--data", type=Path, required=True, help="the dataset (for the windows' splits)")
     ap.add_argument("--history", type=int, default=4, help="context frames of the cache's window index")
@@ -57,13 +57,11 @@ def main() -> None:
     ap.add_argument("--batch", type=int, default=64, help="windows encoded at once")
     args = ap.parse_args()
 
-    final = args.run / "final"
-    model = load_model(final / "model.safetensors").eval()
-    cfg = model.cfg
-    decoder = ResamplerDecoder(cfg.resampler, cfg.encoder.dim, cfg.encoder.num_tokens)
-    extra = load_file(str(final / "extra.safetensors"))
-    decoder.load_state_dict({k[len("decoder.") :]: v for k, v in extra.items() if k.startswith("decoder.")})
-    decoder.eval()
+    checkpoint = resolve_checkpoint(args.run)
+    model = load_model(checkpoint / MODEL_FILE).eval()
+    objective = ResamplerObjective(model)
+    objective.load_stage_modules(read_tensors(checkpoint, EXTRA_FILE))
+    decoder = objective.decoder.eval()
 
     windows, _ = find_windows(Dataset(args.data), args.history, args.future)
     cache = LatentCache(args.encoder_cache)

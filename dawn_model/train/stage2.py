@@ -71,6 +71,12 @@ class ResamplerObjective(nn.Module):
             out.update(aux_denoiser=self.aux_denoiser, aux_head=self.aux_head)
         return out
 
+    def load_stage_modules(self, extra: dict[str, Tensor]) -> None:
+        """Load the stage modules from a checkpoint's extra tensors (``extra.safetensors``)."""
+        for name, module in self.stage_modules().items():
+            p = name + "."
+            module.load_state_dict({k[len(p) :]: v for k, v in extra.items() if k.startswith(p)})
+
     def forward(
         self,
         dense: Tensor,
@@ -163,6 +169,4 @@ class Stage2Task(LatentStageTask):
         own = {k[len("resampler.") :]: v for k, v in teacher.items() if k.startswith("resampler.")}
         if own:
             self.teacher.load_state_dict(own)
-        for name, module in self.objective.stage_modules().items():
-            p = name + "."
-            module.load_state_dict({k[len(p) :]: v for k, v in extra.items() if k.startswith(p)})
+        self.objective.load_stage_modules(extra)
