@@ -89,21 +89,6 @@ def labels(scenes: list[Scene]) -> dict[str, np.ndarray]:
     return out
 
 
-def pixel_features(ds: Dataset, scenes: list[Scene]) -> np.ndarray:
-    """(B, 3 * 32 * 64) anchor frames, area-averaged, in [0, 1]."""
-    h, w = PIXELS
-    out = np.zeros((len(scenes), 3 * h * w), dtype=np.float32)
-    by_log: dict[str, list[int]] = {}
-    for i, s in enumerate(scenes):
-        by_log.setdefault(s.log_id, []).append(i)
-    for log_id, rows in by_log.items():
-        frames = ds.read_video(log_id, [scenes[i].anchor_frame for i in rows])  # (n, H, W, 3) uint8
-        n, fh, fw, _ = frames.shape
-        small = frames.reshape(n, h, fh // h, w, fw // w, 3).mean(axis=(2, 4)) / 255.0
-        out[rows] = small.transpose(0, 3, 1, 2).reshape(n, -1)
-    return out
-
-
 def anchor_frames(ds: Dataset, scenes: list[Scene]) -> np.ndarray:
     """(B, 3, H, W) uint8 anchor frames at the dataset's size."""
     by_log: dict[str, list[int]] = {}
@@ -116,6 +101,14 @@ def anchor_frames(ds: Dataset, scenes: list[Scene]) -> np.ndarray:
             out = np.zeros((len(scenes), *frames.shape[1:]), dtype=np.uint8)
         out[rows] = frames
     return out
+
+
+def pixel_features(frames: np.ndarray) -> np.ndarray:
+    """(B, 3 * 32 * 64) the anchor frames (B, 3, H, W) uint8, area-averaged, in [0, 1]."""
+    h, w = PIXELS
+    n, c, fh, fw = frames.shape
+    small = frames.reshape(n, c, h, fh // h, w, fw // w).mean(axis=(3, 5), dtype=np.float32) / 255.0
+    return small.reshape(n, -1)
 
 
 class FrameCNN(torch.nn.Module):
@@ -350,7 +343,8 @@ def main() -> None:
     ds = Dataset(args.data)
     scenes = load_scenes(ds, history=HISTORY, future=args.future)
     ego = ego_status_features(stack_scenes(scenes))
-    linear = {"ego status": ego, "pixels": pixel_features(ds, scenes)}
+    frames = anchor_frames(ds, scenes)  # read once: the pixels' probe and the CNN both read them
+    linear = {"ego status": ego, "pixels": pixel_features(frames)}
     learned: dict[str, tuple[Callable[[], torch.nn.Module], tuple[np.ndarray, ...], int]] = {}
     if args.reader_epochs:
         ego_in = standardise(ego)
@@ -371,7 +365,6 @@ def main() -> None:
                 reader = partial(TokenReader, n, d, ego.shape[1])
                 learned[f"ego + {name}, reader"] = (reader, (tokens, ego_in), args.reader_epochs)
     if args.cnn_epochs:
-        frames = anchor_frames(ds, scenes)
         learned[f"pixels, CNN ({args.cnn_epochs} epochs)"] = (FrameCNN, (frames,), args.cnn_epochs)
     dims = ", ".join(f"{k} {v.shape[1]}" for k, v in linear.items())
     linear = {k: reduce(v) for k, v in linear.items()}
