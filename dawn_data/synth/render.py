@@ -22,7 +22,13 @@ import numpy as np
 import shapely
 
 from dawn_data.records import Camera
-from dawn_data.synth.scenarios import CROSSING_WIDTH, LAMP_SIZE, SIGNAL_HEAD, SIGNAL_HEAD_BOTTOM
+from dawn_data.synth.scenarios import (
+    CROSSING_WIDTH,
+    LAMP_SIZE,
+    SIGNAL_HEAD,
+    SIGNAL_HEAD_BOTTOM,
+    SIGNAL_SETBACK,
+)
 from dawn_data.synth.world import SynthLog, Track
 
 NEAR = 0.3  # near clipping plane, m
@@ -556,11 +562,12 @@ def _global_box(
 
 
 def _draw_signal(img: np.ndarray, view: _View, log: SynthLog, sig, i: int) -> None:
-    """A gantry on the right shoulder with a three-lamp head over the ego lane, facing the ego."""
+    """A gantry on the right shoulder, beyond the junction, with a three-lamp head over the ego lane,
+    facing the ego."""
     road = log.road
     lw, sw = road.lane_width, road.shoulder_width
     width, height, depth = SIGNAL_HEAD
-    s_head = sig.s_line + 1.5
+    s_head = sig.s_line + SIGNAL_SETBACK
     top = SIGNAL_HEAD_BOTTOM + height
     d_pole = -(lw + sw - 0.4)
     dist = float(np.linalg.norm(road.point(s_head, -lw / 2) - view.pos[:2]))
@@ -657,7 +664,7 @@ def render(log: SynthLog, i: int, camera: Camera, yaw_offset: float = 0.0) -> np
                 continue
         objects.append((float(np.linalg.norm(pc)), 0, j))
     for j, sig in enumerate(log.signals):
-        pc = view.to_cam(np.array([*road.point(sig.s_line + 1.5, -road.lane_width / 2), SIGNAL_HEAD_BOTTOM]))
+        pc = view.to_cam(np.array([*road.point(sig.s_line + SIGNAL_SETBACK, -road.lane_width / 2), SIGNAL_HEAD_BOTTOM]))
         if pc[2] > -5.0 and float(np.linalg.norm(pc)) < OBJECT_RANGE:
             objects.append((float(np.linalg.norm(pc)), 2, j))
     trees = _Trees(view, _scenery(road))

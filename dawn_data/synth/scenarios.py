@@ -3,7 +3,8 @@
 Four families, switched on per corpus (`simulate_log(..., scenarios=...)`; none by default, when the
 world is exactly the plain one):
 
-* `light`: signalised stop lines. A gantry over the ego lane carries a large three-lamp head
+* `light`: signalised stop lines. A gantry over the ego lane beyond the junction carries a large
+  three-lamp head, in view from 60 m before the line to the line itself,
   cycling green / amber / red with random durations and phase; the last FLASH_S of every green
   flashes (the green lamp blinks, as Austrian signals announce the amber), so the image shows a
   green about to end. The ego stops for red, for a flashing green or amber when it can do so
@@ -57,9 +58,14 @@ STOP_COMFORT = 3.5  # m/s^2: the ego stops for amber only if this deceleration s
 STOP_HARD = 6.0  # m/s^2: the hardest braking the ego plans for a red light or a pedestrian
 OVERTAKE_SPEED = 7.0  # m/s: the ego's speed cap while in the oncoming lane
 STANDOFF_M = 14.0  # the ego waits this far behind a stopped car, room to pull out
-SIGNAL_HEAD = (1.1, 3.2, 0.5)  # width, height, depth of the lamp housing, m: readable from 60 m at 256 px
-SIGNAL_HEAD_BOTTOM = 4.2  # m above the ground
-LAMP_SIZE = 0.85  # side of each lamp, m
+# The head stands on the far side of the junction, SIGNAL_SETBACK past the stop line: a head over the
+# line leaves the top of a 70-degree front camera's image about 13 m before it (the red lamp first),
+# so an ego waiting at the line could not see its light turn green. Its size keeps the lamps as many
+# pixels from 60 m before the line as the earlier 1.1 x 3.2 m head over the line had.
+SIGNAL_SETBACK = 16.0  # m past the stop line
+SIGNAL_HEAD = (1.4, 4.0, 0.5)  # width, height, depth of the lamp housing, m: readable from 60 m at 256 px
+SIGNAL_HEAD_BOTTOM = 4.4  # m above the ground
+LAMP_SIZE = 1.05  # side of each lamp, m
 REACTION_S = (0.8, 1.5)  # range of the ego driver's perception-reaction time, s (drawn per log)
 
 

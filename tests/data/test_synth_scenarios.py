@@ -3,6 +3,7 @@ default (the plain world is bit-for-bit what it was), and every format writes an
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import math
 from pathlib import Path
@@ -123,6 +124,27 @@ def test_the_camera_shows_the_lamp_that_is_lit_and_a_flashing_green_blink():
                     assert pixels[lamp] >= 5, (log.index, i, lamp, pixels)
                 seen[lamp] += 1
     assert min(seen.values()) >= 3, seen
+
+
+def test_the_lit_lamp_stays_in_view_from_60_m_out_to_the_stop_line():
+    """An ego waiting at the line must see its light turn green: at 256x128 the lit lamp is in the
+    front image at every distance from 60 m before the line to the line itself (a head over the
+    line left the top of the image about 13 m before it). Traffic is taken out of the scene: a
+    lead vehicle may hide the light, as it would on a real road."""
+    cam = render.front_camera(256, 128)
+    bands = {(0.0, 8.0): 0, (8.0, 15.0): 0, (15.0, 40.0): 0, (40.0, 60.0): 0}
+    for log in _logs("light", 12):
+        for sig in log.signals:
+            for i in range(0, log.n, 3):
+                dist = sig.s_line - (_along(log, i)[0] + EGO_LENGTH / 2)
+                lamp = str(sig.lamps[i])
+                band = next((b for b in bands if b[0] < dist <= b[1]), None)
+                if band is None or lamp not in ("red", "green"):
+                    continue
+                pixels = _lamp_pixels(render.render(dataclasses.replace(log, tracks=[]), i, cam))
+                assert pixels[lamp] >= 3, (log.index, i, round(dist, 1), lamp, pixels)
+                bands[band] += 1
+    assert min(bands.values()) >= 3, bands
 
 
 def test_the_ego_stops_for_a_flashing_green_it_can_stop_for():
