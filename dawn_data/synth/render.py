@@ -664,7 +664,8 @@ def render(log: SynthLog, i: int, camera: Camera, yaw_offset: float = 0.0) -> np
                 continue
         objects.append((float(np.linalg.norm(pc)), 0, j))
     for j, sig in enumerate(log.signals):
-        pc = view.to_cam(np.array([*road.point(sig.s_line + SIGNAL_SETBACK, -road.lane_width / 2), SIGNAL_HEAD_BOTTOM]))
+        head = road.point(sig.s_line + SIGNAL_SETBACK, -road.lane_width / 2)
+        pc = view.to_cam(np.array([*head, SIGNAL_HEAD_BOTTOM]))
         if pc[2] > -5.0 and float(np.linalg.norm(pc)) < OBJECT_RANGE:
             objects.append((float(np.linalg.norm(pc)), 2, j))
     trees = _Trees(view, _scenery(road))
