@@ -30,7 +30,10 @@ def _files(root: Path) -> dict[str, bytes]:
 def corpus(tmp_path_factory) -> tuple[Path, dict[str, bytes]]:
     root = tmp_path_factory.mktemp("kill")
     src = root / "navsim"
-    get_writer("navsim")(src, logs=4, seconds=8.0, seed=5)
+    # the logs after the first must take well over the longest kill delay (0.15 s) to convert: 8 s
+    # logs (16 frames) were converted and published within it on a fast machine; 40 s logs take
+    # about 0.2 s each at 256x128
+    get_writer("navsim")(src, logs=4, seconds=40.0, seed=5)
     ref = root / "reference"
     subprocess.run(
         [*CLI, "convert", "navsim", "--src", src, "--out", ref, "--size", "256x128"],
