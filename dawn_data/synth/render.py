@@ -22,13 +22,7 @@ import numpy as np
 import shapely
 
 from dawn_data.records import Camera
-from dawn_data.synth.scenarios import (
-    CROSSING_WIDTH,
-    LAMP_SIZE,
-    SIGNAL_HEAD,
-    SIGNAL_HEAD_BOTTOM,
-    SIGNAL_SETBACK,
-)
+from dawn_data.synth.scenarios import CROSSING_WIDTH, LAMP_SIZE, SIGNAL_HEAD, SIGNAL_HEAD_BOTTOM
 from dawn_data.synth.world import SynthLog, Track
 
 NEAR = 0.3  # near clipping plane, m
@@ -567,7 +561,7 @@ def _draw_signal(img: np.ndarray, view: _View, log: SynthLog, sig, i: int) -> No
     road = log.road
     lw, sw = road.lane_width, road.shoulder_width
     width, height, depth = SIGNAL_HEAD
-    s_head = sig.s_line + SIGNAL_SETBACK
+    s_head = sig.s_head
     top = SIGNAL_HEAD_BOTTOM + height
     d_pole = -(lw + sw - 0.4)
     dist = float(np.linalg.norm(road.point(s_head, -lw / 2) - view.pos[:2]))
@@ -664,8 +658,7 @@ def render(log: SynthLog, i: int, camera: Camera, yaw_offset: float = 0.0) -> np
                 continue
         objects.append((float(np.linalg.norm(pc)), 0, j))
     for j, sig in enumerate(log.signals):
-        head = road.point(sig.s_line + SIGNAL_SETBACK, -road.lane_width / 2)
-        pc = view.to_cam(np.array([*head, SIGNAL_HEAD_BOTTOM]))
+        pc = view.to_cam(np.array([*road.point(sig.s_head, -road.lane_width / 2), SIGNAL_HEAD_BOTTOM]))
         if pc[2] > -5.0 and float(np.linalg.norm(pc)) < OBJECT_RANGE:
             objects.append((float(np.linalg.norm(pc)), 2, j))
     trees = _Trees(view, _scenery(road))

@@ -87,7 +87,8 @@ def parse_scenarios(value: str | Iterable[str] | None) -> tuple[str, ...]:
 
 @dataclass
 class Signal:
-    """A traffic light over the ego lane; its stop line is across the ego lane at `s_line`."""
+    """A traffic light over the ego lane; its stop line is across the ego lane at `s_line`, its head
+    at `s_head`, beyond the junction."""
 
     s_line: float
     green: float  # seconds of each phase
@@ -96,6 +97,11 @@ class Signal:
     offset: float  # seconds into the cycle at t = 0
     states: np.ndarray = field(default_factory=lambda: np.empty(0, dtype=object))  # (N,) per log step
     lamps: np.ndarray = field(default_factory=lambda: np.empty(0, dtype=object))  # (N,) the lamp lit, or ''
+
+    @property
+    def s_head(self) -> float:
+        """Where along the road the lamp housing stands."""
+        return self.s_line + SIGNAL_SETBACK
 
     @property
     def period(self) -> float:
