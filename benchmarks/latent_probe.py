@@ -216,8 +216,7 @@ def reader_out_of_fold(
 def cache_tokens(path: Path, scenes: list[Scene], name: str) -> np.ndarray:
     """(B, N, D) float32 tokens of the windows from a latent cache."""
     cache = LatentCache(path)
-    x = cache.read(name, cache.positions_of([s.window_id for s in scenes]))
-    return x.reshape(len(scenes), -1, x.shape[-1]).astype(np.float32)
+    return cache.read(name, cache.positions_of([s.window_id for s in scenes]))
 
 
 def _fit(x: torch.Tensor, y: torch.Tensor, lam: float) -> torch.Tensor:

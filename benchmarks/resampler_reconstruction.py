@@ -72,8 +72,7 @@ def main() -> None:
         ids = windows.filter(windows["split"] == split)["window_id"].to_list()
         if not ids:
             continue
-        x = cache.read("dense", cache.positions_of(ids)).astype(np.float32)
-        x = x.reshape(len(ids), -1, x.shape[-1])  # (n, N, D)
+        x = cache.read("dense", cache.positions_of(ids))  # (n, N, D) float32
         zs, rs = [], []
         with torch.no_grad():
             for start in range(0, len(ids), args.batch):
