@@ -39,6 +39,11 @@ import time
 from collections import defaultdict
 from pathlib import Path
 
+# A spawned worker re-imports its parent's main module: `dawn-data convert`'s workers import the command
+# line module, so this script (the main module of every measured run) imports it too, and its workers
+# start as the command's do.
+import dawn_data.cli  # noqa: F401
+
 SAMPLE_S = 0.05
 # Libraries a source's reader imports lazily: a per-process constant, imported before the clock.
 WARM_IMPORTS = {

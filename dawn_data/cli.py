@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import inspect
 import json
+import multiprocessing
 from pathlib import Path
 from typing import Optional
 
@@ -331,6 +332,10 @@ def export_lerobot(
 
 def _register_cache() -> None:
     # Provided by the model package (entry point); torch and the model load inside the command.
+    if multiprocessing.current_process().name != "MainProcess":
+        # A spawned worker (convert, synth) re-imports this module as its parent's main and never runs
+        # a command; the entry point would import the latent cache and polars into every worker's start.
+        return
     from dawn_data.cache_cli import cache_latents
 
     app.command("cache-latents")(cache_latents)

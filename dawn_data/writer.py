@@ -24,7 +24,6 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from dawn_data import __version__
-from dawn_data.card import write_dataset_card
 from dawn_data.schema import SCHEMA_VERSION, arrow_schema, command_convention, provenance
 from dawn_data.staging import atomic_path, write_text_atomic
 
@@ -170,6 +169,10 @@ class DatasetWriter:
             **info,
         }
         write_json_atomic(full_info, self.staging / "meta" / "info.json")
+        # imported here: the card reads the dataset through polars, which conversion workers never use
+        # and whose import is a third of a spawned worker's start
+        from dawn_data.card import write_dataset_card
+
         write_dataset_card(self.staging)
         shutil.rmtree(self.staging / "parts")
         if self.out.exists():
