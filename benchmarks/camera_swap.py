@@ -11,7 +11,10 @@ windows this script plans with:
 * `mean z`: every window given the mean of all windows' z.
 
 It prints L2@3s (UniAD convention: the value at 3 s, m) overall and per scenario family for each,
-and how far each variant's plan at 3 s lies from the own-z plan (mean L2, m).
+and how far each variant's plan at 3 s lies from the own-z plan (mean L2, m). A second table splits
+the own-z plan's error into what the modes offer and what the scores pick: the top-scoring mode (the
+plan), the best of the M modes at 3 s (an oracle), the score-weighted mean of the modes, the plain
+mean over modes (a random pick), and how often the top-scoring mode is the best one.
 
     python benchmarks/camera_swap.py --checkpoint demo_out/runs/stage4 --data demo_out/datasets/navsim
 """
@@ -27,7 +30,7 @@ import torch
 
 from dawn_data.dataset import Dataset
 from dawn_model.eval.families import family_groups, l2_at
-from dawn_model.evaluate import encode_windows, eval_windows, load_dawn, plan_windows
+from dawn_model.evaluate import Plans, encode_windows, eval_windows, load_dawn, plan_windows
 
 
 def other_log_order(log_ids: list[str], seed: int = 0) -> np.ndarray:
@@ -58,6 +61,26 @@ def _moved(a: np.ndarray, b: np.ndarray, dt: float) -> float:
     return float(np.linalg.norm(a[:, k, :2] - b[:, k, :2], axis=-1).mean())
 
 
+def mode_errors(plans: Plans, scenes: list, groups: dict[str, list[int]]) -> dict[str, tuple[float, ...]]:
+    """Per group: mean L2 at 3 s of the top-scoring mode, of the best mode, of the score-weighted mean
+    of the modes and averaged over the modes, and the share of windows whose top mode is the best."""
+    k = int(round(3.0 / scenes[0].dt)) - 1
+    gt = np.array([s.future[k, :2] if len(s.future) > k else (np.nan, np.nan) for s in scenes])
+    at = plans.modes[:, :, k, :2]  # (N, M, 2)
+    err = np.linalg.norm(at - gt[:, None], axis=-1)  # (N, M)
+    top_mode = plans.scores.argmax(axis=1)
+    top = err[np.arange(len(err)), top_mode]
+    weighted = np.linalg.norm((plans.scores[:, :, None] * at).sum(axis=1) - gt, axis=-1)
+    hit = (top_mode == err.argmin(axis=1)).astype(float)
+    out = {}
+    for g, idx in groups.items():
+        rows = [i for i in idx if np.isfinite(gt[i]).all()]
+        out[g] = tuple(
+            float(np.mean(v[rows])) for v in (top, err.min(axis=1), weighted, err.mean(axis=1), hit)
+        )
+    return out
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--checkpoint", type=Path, required=True, help="a trained stage-4 run or checkpoint")
@@ -70,8 +93,9 @@ def main() -> None:
     data = eval_windows(Dataset(args.data), model, with_train=False)
     z, c = encode_windows(model, data)
     order = other_log_order(data.windows["log_id"].to_list())
+    plans = {"own z": plan_windows(model, z, c)}
     variants = {
-        "own z": plan_windows(model, z, c).trajectory,
+        "own z": plans["own z"].trajectory,
         "own z, solver seed 1": plan_windows(model, z, c, seed=1).trajectory,
         "z of another log": plan_windows(model, z[torch.from_numpy(order)], c).trajectory,
         "mean z": plan_windows(model, z.mean(dim=0, keepdim=True).expand_as(z).contiguous(), c).trajectory,
@@ -87,6 +111,11 @@ def main() -> None:
     for name, plan in variants.items():
         cells = [f"{l2_at(plan[idx], [scenes[i] for i in idx]):.2f}" for idx in groups.values()]
         print(f"| {name} | " + " | ".join(cells) + f" | {_moved(plan, own, dt):.2f} |")
+    print("\nThe own-z plan's modes, L2@3s (m) by family:\n")
+    print("| family | top-scoring mode | best of M | score-weighted mean | mean over modes | top = best |")
+    print("|---|---:|---:|---:|---:|---:|")
+    for g, values in mode_errors(plans["own z"], scenes, groups).items():
+        print(f"| {g} ({len(groups[g])}) | " + " | ".join(f"{v:.2f}" for v in values) + " |")
     print(f"\n{time.perf_counter() - t0:.0f} s")
 
 
