@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import json
 import sys
 import time
 from dataclasses import dataclass
@@ -70,11 +71,13 @@ class Variant:
     epochs: int
     max_steps: int | None = None  # 1: an untrained encoder (its first step only)
     dim: int | None = None  # encoder width; None: the pipeline's
+    tubelet: int | None = None  # frames per token; None: the pipeline's
 
     def describe(self) -> str:
         trained = "untrained (1 step)" if self.max_steps == 1 else f"{self.epochs} epochs"
         width = f", width {self.dim}" if self.dim else ""
-        return f"patch {self.patch}{width}, {self.masks}, {trained}"
+        tubelet = f", tubelet {self.tubelet}" if self.tubelet else ""
+        return f"patch {self.patch}{width}{tubelet}, {self.masks}, {trained}"
 
 
 VARIANTS: dict[str, Variant] = {
@@ -90,11 +93,16 @@ VARIANTS: dict[str, Variant] = {
     "slice-p8": Variant(8, "vjepa2 + whole slice", 2),
     "untrained-w384": Variant(16, "vjepa2", 2, max_steps=1, dim=384),
     "demo-w384": Variant(16, "vjepa2", 2, dim=384),
+    "untrained-t1": Variant(16, "vjepa2", 2, max_steps=1, tubelet=1),
+    "demo-t1": Variant(16, "vjepa2", 2, tubelet=1),
 }
 
 
 def variant_pipeline(base: PipelineConfig, v: Variant) -> PipelineConfig:
-    encoder = dataclasses.replace(base.model.encoder, patch_size=v.patch, dim=v.dim or base.model.encoder.dim)
+    enc = base.model.encoder
+    encoder = dataclasses.replace(
+        enc, patch_size=v.patch, dim=v.dim or enc.dim, tubelet_size=v.tubelet or enc.tubelet_size
+    )
     return dataclasses.replace(
         base,
         model=dataclasses.replace(base.model, encoder=encoder),
@@ -112,8 +120,13 @@ def train_stage1(pipeline: PipelineConfig, v: Variant, data: Path, run: Path) ->
         task = stage(1).task_class()(
             pipeline, data=data, split="train", num_workers=1, mask_specs=MASKS[v.masks]
         )
+        # an interrupted run resumes from its last checkpoint; a finished one returns at once
         opts = LoopOptions(
-            run=run, max_steps=v.max_steps, tensorboard=False, extra_run_info={"masks": v.masks}
+            run=run,
+            resume=(run / "run.json").exists(),
+            max_steps=v.max_steps,
+            tensorboard=False,
+            extra_run_info={"masks": v.masks},
         )
         run_training(task, pipeline, pipeline.stage1, env, opts)
     finally:
@@ -132,6 +145,26 @@ def probe_corpus(args: argparse.Namespace, size: tuple[int, int]) -> Dataset:
     if not (ds.root / "index" / windows_filename(lp.HISTORY, FUTURE, 1)).exists():
         build_index(ds, lp.HISTORY, FUTURE, 1)
     return ds
+
+
+def frames_before(ds: Dataset, scenes: list, offset: int) -> np.ndarray:
+    """(B, 3, H, W) uint8 frames ``offset`` frames before each window's anchor (frames of its clip)."""
+    by_log: dict[str, list[int]] = {}
+    for i, s in enumerate(scenes):
+        by_log.setdefault(s.log_id, []).append(i)
+    out = None
+    for log_id, rows in by_log.items():
+        frames = ds.read_video(log_id, [scenes[i].anchor_frame - offset for i in rows]).transpose(0, 3, 1, 2)
+        if out is None:
+            out = np.zeros((len(scenes), *frames.shape[1:]), dtype=np.uint8)
+        out[rows] = frames
+    return out
+
+
+def cache_complete(cache: Path) -> bool:
+    """Whether `cache` holds a finished latent cache (an interrupted one is built again, resumed)."""
+    manifest = cache / "manifest.json"
+    return manifest.exists() and bool(json.loads(manifest.read_text(encoding="utf-8")).get("complete"))
 
 
 def raw_patches(frames: np.ndarray, patch: int) -> np.ndarray:
@@ -205,14 +238,29 @@ def main() -> None:
                 partial(lp.TokenReader, *tokens.shape[1:]),
                 (lp.standardise(tokens),),
             )
+        # What a patch-16, 96-wide embedding can keep, before any training: a fixed random projection
+        # of the anchor frame's patches, and of the two-frame tubelets the encoder embeds
+        previous = frames_before(ds, scenes, 1)
+        rng = np.random.default_rng(0)
+        width = base.model.encoder.dim
+        for name, tokens in (
+            ("16-px patches", raw_patches(frames, 16)),
+            ("16-px tubelets", np.concatenate([raw_patches(previous, 16), raw_patches(frames, 16)], axis=2)),
+        ):
+            projected = tokens @ (rng.standard_normal((tokens.shape[2], width)) / np.sqrt(tokens.shape[2]))
+            row(
+                f"raw {name}, random projection to {width}",
+                "anchor frame" if name.endswith("patches") else "the frame before and the anchor frame",
+                partial(lp.TokenReader, *projected.shape[1:]),
+                (lp.standardise(projected.astype(np.float32)),),
+            )
     from dawn_model.train.cache_latents import build_cache
 
     for name in names:
         v = VARIANTS[name]
         run, cache = args.out / "runs" / name, args.out / "caches" / name
-        if not (run / "final" / "model.safetensors").exists():
+        if not cache_complete(cache):
             train_stage1(variant_pipeline(base, v), v, args.train_data, run)
-        if not (cache / "manifest.json").exists():
             build_cache(
                 ds.root, run, "encoder", cache, dtype="fp32", precision="fp32", device="cpu", progress=False
             )

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import json
+
 import numpy as np
 import pytest
 
@@ -38,6 +40,17 @@ def test_each_variant_changes_only_what_it_names(name: str) -> None:
     cfg = bench.variant_pipeline(base, v)
     assert cfg.model.encoder.patch_size == v.patch
     assert cfg.model.encoder.dim == (v.dim or base.model.encoder.dim)
+    assert cfg.model.encoder.tubelet_size == (v.tubelet or base.model.encoder.tubelet_size)
     assert cfg.stage1.epochs == v.epochs
     assert cfg.model.resampler == base.model.resampler and cfg.stage2 == base.stage2
     assert v.masks in bench.MASKS
+
+
+def test_only_a_finished_cache_counts_as_done(tmp_path) -> None:
+    cache = tmp_path / "cache"
+    assert not bench.cache_complete(cache)
+    cache.mkdir()
+    (cache / "manifest.json").write_text(json.dumps({"complete": False}))
+    assert not bench.cache_complete(cache)  # interrupted: built again
+    (cache / "manifest.json").write_text(json.dumps({"complete": True}))
+    assert bench.cache_complete(cache)
