@@ -11,11 +11,14 @@ of signalised junctions only and puts the encoder beside readers of the raw pixe
   amber or a flashing green, against green), on the windows with such a light;
 * controls: the ego-status reader (what a camera-free planner has), a small CNN on the anchor frame, and
   the token reader on the anchor frame's raw pixel patches (16 and 8 px): whether the reader can find
-  the lamp at all when the pixels are handed to it whole;
+  the lamp at all when the pixels are handed to it whole; and on a fixed random projection, as wide as
+  the pipeline's encoder, of the anchor frame's 16-px patches and of the two-frame 16-px tubelets the
+  encoder embeds: what a linear embedding of that width can keep before any training;
 * the variants (`--variants`): stage 1 of the pipeline trained on `--train-data` (the demo's corpus) with
-  the patch size, mask generators and epochs of each row (`VARIANTS`), and untrained encoders (one step
-  at the warm-up's first learning rate) as the floor a training objective should stay above. Each
-  variant's encoder tokens of the probe corpus are cached and read by the same token reader.
+  the patch size, width, tubelet, mask generators and epochs of each row (`VARIANTS`), and untrained
+  encoders (one step at the warm-up's first learning rate) as the floor a training objective should
+  stay above. Each variant's encoder tokens of the probe corpus are cached and read by the same token
+  reader.
 
 Every score is out of fold over whole logs (`latent_probe.py`: balanced accuracy / ROC AUC, 0.50 is
 chance). Runs and caches are kept in `--out` and reused by a later run.
@@ -28,6 +31,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import shutil
 import sys
 import time
 from dataclasses import dataclass
@@ -136,6 +140,7 @@ def train_stage1(pipeline: PipelineConfig, v: Variant, data: Path, run: Path) ->
 def probe_corpus(args: argparse.Namespace, size: tuple[int, int]) -> Dataset:
     root = args.out / "probe-data"
     if args.probe_data is None and not (root / "ds" / "meta" / "info.json").exists():
+        shutil.rmtree(root, ignore_errors=True)  # what an interrupted run left of it: made again
         get_writer("navsim")(
             root / "src", logs=args.logs, seconds=args.seconds, seed=args.seed, scenarios="light"
         )
