@@ -29,7 +29,7 @@ import numpy as np
 import torch
 
 from dawn_data.dataset import Dataset
-from dawn_model.eval.families import family_groups, l2_at
+from dawn_model.eval.families import family_groups, l2_at, recorded_position_at
 from dawn_model.evaluate import Plans, encode_windows, eval_windows, load_dawn, plan_windows
 
 
@@ -64,8 +64,7 @@ def _moved(a: np.ndarray, b: np.ndarray, dt: float) -> float:
 def mode_errors(plans: Plans, scenes: list, groups: dict[str, list[int]]) -> dict[str, tuple[float, ...]]:
     """Per group: mean L2 at 3 s of the top-scoring mode, of the best mode, of the score-weighted mean
     of the modes and averaged over the modes, and the share of windows whose top mode is the best."""
-    k = int(round(3.0 / scenes[0].dt)) - 1
-    gt = np.array([s.future[k, :2] if len(s.future) > k else (np.nan, np.nan) for s in scenes])
+    k, gt = recorded_position_at(scenes, 3.0)
     at = plans.modes[:, :, k, :2]  # (N, M, 2)
     err = np.linalg.norm(at - gt[:, None], axis=-1)  # (N, M)
     top_mode = plans.scores.argmax(axis=1)

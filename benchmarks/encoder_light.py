@@ -152,20 +152,6 @@ def probe_corpus(args: argparse.Namespace, size: tuple[int, int]) -> Dataset:
     return ds
 
 
-def frames_before(ds: Dataset, scenes: list, offset: int) -> np.ndarray:
-    """(B, 3, H, W) uint8 frames ``offset`` frames before each window's anchor (frames of its clip)."""
-    by_log: dict[str, list[int]] = {}
-    for i, s in enumerate(scenes):
-        by_log.setdefault(s.log_id, []).append(i)
-    out = None
-    for log_id, rows in by_log.items():
-        frames = ds.read_video(log_id, [scenes[i].anchor_frame - offset for i in rows]).transpose(0, 3, 1, 2)
-        if out is None:
-            out = np.zeros((len(scenes), *frames.shape[1:]), dtype=np.uint8)
-        out[rows] = frames
-    return out
-
-
 def cache_complete(cache: Path) -> bool:
     """Whether `cache` holds a finished latent cache (an interrupted one is built again, resumed)."""
     manifest = cache / "manifest.json"
@@ -245,7 +231,7 @@ def main() -> None:
             )
         # What a patch-16, 96-wide embedding can keep, before any training: a fixed random projection
         # of the anchor frame's patches, and of the two-frame tubelets the encoder embeds
-        previous = frames_before(ds, scenes, 1)
+        previous = lp.anchor_frames(ds, scenes, before=1)
         rng = np.random.default_rng(0)
         width = base.model.encoder.dim
         for name, tokens in (

@@ -89,14 +89,15 @@ def labels(scenes: list[Scene]) -> dict[str, np.ndarray]:
     return out
 
 
-def anchor_frames(ds: Dataset, scenes: list[Scene]) -> np.ndarray:
-    """(B, 3, H, W) uint8 anchor frames at the dataset's size."""
+def anchor_frames(ds: Dataset, scenes: list[Scene], before: int = 0) -> np.ndarray:
+    """(B, 3, H, W) uint8 anchor frames at the dataset's size, or the frames ``before`` frames earlier
+    (frames of the same clips)."""
     by_log: dict[str, list[int]] = {}
     for i, s in enumerate(scenes):
         by_log.setdefault(s.log_id, []).append(i)
     out = None
     for log_id, rows in by_log.items():
-        frames = ds.read_video(log_id, [scenes[i].anchor_frame for i in rows]).transpose(0, 3, 1, 2)
+        frames = ds.read_video(log_id, [scenes[i].anchor_frame - before for i in rows]).transpose(0, 3, 1, 2)
         if out is None:
             out = np.zeros((len(scenes), *frames.shape[1:]), dtype=np.uint8)
         out[rows] = frames

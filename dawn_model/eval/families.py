@@ -30,13 +30,19 @@ def family_groups(scenes: Sequence[Scene]) -> dict[str, list[int]]:
     return {f: groups[f] for f in order}
 
 
+def recorded_position_at(scenes: Sequence[Scene], seconds: float) -> tuple[int, np.ndarray]:
+    """The future pose index of `seconds` and each window's recorded (x, y) there, (B, 2); NaN where a
+    window's recorded future is shorter."""
+    k = int(round(seconds / scenes[0].dt)) - 1
+    return k, np.array([s.future[k, :2] if len(s.future) > k else (np.nan, np.nan) for s in scenes])
+
+
 def l2_at(pred: np.ndarray, scenes: Sequence[Scene], seconds: float = 3.0) -> float:
     """Mean L2 (m) between planned and recorded positions at `seconds` (UniAD: the value at t), over
     the windows that have that future pose."""
     if not scenes:
         return float("nan")
-    k = int(round(seconds / scenes[0].dt)) - 1
-    gt = np.array([s.future[k, :2] if len(s.future) > k else (np.nan, np.nan) for s in scenes])
+    k, gt = recorded_position_at(scenes, seconds)
     err = l2_errors(np.asarray(pred)[:, k], gt)
     return float(np.nanmean(err)) if np.isfinite(err).any() else float("nan")
 
