@@ -75,6 +75,8 @@ class Diffusion:
         sigmas = ((1 - self.alphas_cumprod) / self.alphas_cumprod) ** 0.5
         # sigma of each inference step, then 0 for the clean end point
         self.sigmas = torch.cat((sigmas[self.timesteps], torch.zeros(1, device="cpu"))).to(torch.float32)
+        # the solver's scalars depend on the schedule only: worked out once, not at every solve
+        self._coefficients = [self._step_coefficients(i) for i in range(self.steps)]
 
     # training ---------------------------------------------------------------------------------------
     def sample_timesteps(
@@ -125,30 +127,32 @@ class Diffusion:
         alpha, sigma = self._alpha_sigma(self.sigmas[step])
         return (x - sigma * output) / alpha
 
+    def _step_coefficients(self, i: int) -> tuple[Tensor, Tensor, Tensor | None, Tensor | None]:
+        """The scalars of solver step i (0-d float32): x_next = a x - b x0 [- c (1 / r0) (x0 - x0_prev)],
+        as (a, b, 1 / r0, c); the last two are None for a first-order step."""
+        alpha_t, sigma_t = self._alpha_sigma(self.sigmas[i + 1])
+        alpha_s0, sigma_s0 = self._alpha_sigma(self.sigmas[i])
+        lam_t = torch.log(alpha_t) - torch.log(sigma_t)
+        lam_s0 = torch.log(alpha_s0) - torch.log(sigma_s0)
+        h = lam_t - lam_s0
+        a, b = sigma_t / sigma_s0, alpha_t * (torch.exp(-h) - 1.0)
+        if self.cfg.solver_order == 1 or i == 0 or i == len(self.timesteps) - 1:
+            return a, b, None, None
+        alpha_s1, sigma_s1 = self._alpha_sigma(self.sigmas[i - 1])
+        lam_s1 = torch.log(alpha_s1) - torch.log(sigma_s1)
+        r0 = (lam_s0 - lam_s1) / h
+        return a, b, 1.0 / r0, 0.5 * b
+
     def sample(self, model_fn: ModelFn, x_T: Tensor) -> Tensor:
         """Solve from noise x_T in ``steps`` model calls; returns the clean sample (x_T's dtype)."""
         x = x_T.to(torch.float32)
         previous: Tensor | None = None
-        last = len(self.timesteps) - 1
         for i, t in enumerate(self.timesteps):
             x0 = self.to_x0(model_fn(x.to(x_T.dtype), t), x, i).to(torch.float32)
-            alpha_t, sigma_t = self._alpha_sigma(self.sigmas[i + 1])
-            alpha_s0, sigma_s0 = self._alpha_sigma(self.sigmas[i])
-            lam_t = torch.log(alpha_t) - torch.log(sigma_t)
-            lam_s0 = torch.log(alpha_s0) - torch.log(sigma_s0)
-            h = lam_t - lam_s0
-            first_order = self.cfg.solver_order == 1 or previous is None or i == last
-            if first_order:
-                x = (sigma_t / sigma_s0) * x - (alpha_t * (torch.exp(-h) - 1.0)) * x0
+            a, b, inv_r0, c = self._coefficients[i]
+            if inv_r0 is None or previous is None:  # first order
+                x = a * x - b * x0
             else:
-                alpha_s1, sigma_s1 = self._alpha_sigma(self.sigmas[i - 1])
-                lam_s1 = torch.log(alpha_s1) - torch.log(sigma_s1)
-                r0 = (lam_s0 - lam_s1) / h
-                d1 = (1.0 / r0) * (x0 - previous)
-                x = (
-                    (sigma_t / sigma_s0) * x
-                    - (alpha_t * (torch.exp(-h) - 1.0)) * x0
-                    - 0.5 * (alpha_t * (torch.exp(-h) - 1.0)) * d1
-                )
+                x = a * x - b * x0 - c * (inv_r0 * (x0 - previous))
             previous = x0
         return x.to(x_T.dtype)

@@ -38,9 +38,10 @@ class CausalSelfAttention(nn.Module):
         self, x: Tensor, rope: tuple[Tensor, Tensor], mask: Tensor | None, past: KV | None
     ) -> tuple[Tensor, KV]:
         b, n, c = x.shape
-        q, k, v = self.qkv(x).unflatten(-1, (3, self.heads, -1)).permute(2, 0, 3, 1, 4)  # (B, h, n, hd)
-        cos, sin = rope  # (n, hd)
-        q, k = apply_rope(q, cos, sin), apply_rope(k, cos, sin)
+        qkv = self.qkv(x).unflatten(-1, (3, self.heads, -1)).permute(2, 0, 3, 1, 4)  # (3, B, h, n, hd)
+        cos, sin = rope  # (n, hd), or (1, hd) when every token of x is at the same time
+        q, k = apply_rope(qkv[:2], cos, sin)  # queries and keys in one rotation
+        v = qkv[2]
         if past is not None:
             k, v = torch.cat((past[0], k), dim=2), torch.cat((past[1], v), dim=2)
         out = F.scaled_dot_product_attention(q, k, v, attn_mask=mask)
@@ -100,16 +101,31 @@ class WorldPredictor(nn.Module):
             block.attn.proj.weight.data.div_((2.0 * i) ** 0.5)
             block.mlp.fc2.weight.data.div_((2.0 * i) ** 0.5)
 
-    def _block(self, step: int, z_t: Tensor, c: Tensor | None, action: Tensor | None) -> tuple[Tensor, int]:
+    def _embedded(
+        self, z: Tensor, c: Tensor | None, action: Tensor | None, steps: int
+    ) -> tuple[Tensor | None, Tensor, Tensor | None]:
+        """What the time blocks of ``steps`` steps add to their tokens, computed once for all of them:
+        the condition tokens (B, Nc, dim), the latent tokens' slot and kind (1, Nz, dim) and the action
+        tokens of poses 1 .. min(steps, H) (B, S, dim); None where there is no such input."""
+        cond = None if c is None else self.cond_in(c) + self.kind[self.KIND_CONDITION]
+        latent = self.slot + self.kind[self.KIND_LATENT]
+        poses = None
+        if action is not None and steps > 0:
+            poses = self.action_in(action[:, :steps].to(z.dtype)) + self.kind[self.KIND_ACTION]
+        return cond, latent, poses
+
+    def _block(
+        self, step: int, z_t: Tensor, embedded: tuple[Tensor | None, Tensor, Tensor | None]
+    ) -> tuple[Tensor, int]:
         """Tokens of time block `step` (B, n, dim) and the index of its first latent token."""
+        cond, latent, poses = embedded
         parts = []
-        if step == 0 and c is not None:
-            parts.append(self.cond_in(c) + self.kind[self.KIND_CONDITION])
+        if step == 0 and cond is not None:
+            parts.append(cond)
         start = sum(p.shape[1] for p in parts)
-        parts.append(self.latent_in(z_t) + self.slot + self.kind[self.KIND_LATENT])
-        if action is not None and step < action.shape[1]:
-            pose = action[:, step : step + 1]  # pose step+1 drives the transition z_step -> z_step+1
-            parts.append(self.action_in(pose.to(z_t.dtype)) + self.kind[self.KIND_ACTION])
+        parts.append(self.latent_in(z_t) + latent)
+        if poses is not None and step < poses.shape[1]:
+            parts.append(poses[:, step : step + 1])  # pose step+1 drives the transition z_step -> z_step+1
         return torch.cat(parts, dim=1), start
 
     def _check(self, z: Tensor, action: Tensor | None) -> None:
@@ -136,10 +152,11 @@ class WorldPredictor(nn.Module):
         self._check(z, action)
         steps = future.shape[1]
         inputs = [z] + [future[:, s] for s in range(steps - 1)]
+        embedded = self._embedded(z, c, action, steps)
         tokens, times, starts = [], [], []
         offset = 0
         for s, z_s in enumerate(inputs):
-            block, start = self._block(s, z_s, c, action)
+            block, start = self._block(s, z_s, embedded)
             tokens.append(block)
             starts.append(offset + start)
             times.append(torch.full((block.shape[1],), s, device=z.device))
@@ -162,9 +179,12 @@ class WorldPredictor(nn.Module):
         past: list[KV | None] = [None] * len(self.blocks)
         outputs = []
         z_s = z
+        embedded = self._embedded(z, c, action, steps)
+        # every token of a block is at the block's time: one (1, head_dim) row of the tables per step
+        cos_all, sin_all = self._rope(torch.arange(steps, device=z.device))  # (steps, head_dim)
         for s in range(steps):
-            x, start = self._block(s, z_s, c, action)
-            cos, sin = self._rope(torch.full((x.shape[1],), s, device=z.device))
+            x, start = self._block(s, z_s, embedded)
+            cos, sin = cos_all[s : s + 1], sin_all[s : s + 1]
             for i, blk in enumerate(self.blocks):
                 x, past[i] = self._run_block(blk, x, cos, sin, None, past[i])
             z_s = self.latent_out(self.norm(x[:, start : start + self.num_latents]))
