@@ -15,10 +15,10 @@ of signalised junctions only and puts the encoder beside readers of the raw pixe
   the pipeline's encoder, of the anchor frame's 16-px patches and of the two-frame 16-px tubelets the
   encoder embeds: what a linear embedding of that width can keep before any training;
 * the variants (`--variants`): stage 1 of the pipeline trained on `--train-data` (the demo's corpus) with
-  the patch size, width, tubelet, mask generators and epochs of each row (`VARIANTS`), and untrained
-  encoders (one step at the warm-up's first learning rate) as the floor a training objective should
-  stay above. Each variant's encoder tokens of the probe corpus are cached and read by the same token
-  reader.
+  the patch size, width, tubelet, mask generators, pixel term and epochs of each row (`VARIANTS`), and
+  untrained encoders (one step at the warm-up's first learning rate) as the floor a training objective
+  should stay above. Each variant's encoder tokens of the probe corpus are cached and read by the same
+  token reader.
 
 Every score is out of fold over whole logs (`latent_probe.py`: balanced accuracy / ROC AUC, 0.50 is
 chance). Runs and caches are kept in `--out` and reused by a later run.
@@ -76,12 +76,14 @@ class Variant:
     max_steps: int | None = None  # 1: an untrained encoder (its first step only)
     dim: int | None = None  # encoder width; None: the pipeline's
     tubelet: int | None = None  # frames per token; None: the pipeline's
+    pixel: float = 0.0  # weight of stage 1's pixel term ([stage1] pixel_weight); 0: none
 
     def describe(self) -> str:
         trained = "untrained (1 step)" if self.max_steps == 1 else f"{self.epochs} epochs"
         width = f", width {self.dim}" if self.dim else ""
         tubelet = f", tubelet {self.tubelet}" if self.tubelet else ""
-        return f"patch {self.patch}{width}{tubelet}, {self.masks}, {trained}"
+        pixel = f" + pixels x {self.pixel:g}" if self.pixel else ""
+        return f"patch {self.patch}{width}{tubelet}, {self.masks}{pixel}, {trained}"
 
 
 VARIANTS: dict[str, Variant] = {
@@ -99,6 +101,9 @@ VARIANTS: dict[str, Variant] = {
     "demo-w384": Variant(16, "vjepa2", 2, dim=384),
     "untrained-t1": Variant(16, "vjepa2", 2, max_steps=1, tubelet=1),
     "demo-t1": Variant(16, "vjepa2", 2, tubelet=1),
+    "pixel": Variant(16, "vjepa2", 2, pixel=1.0),
+    "pixel-8ep": Variant(16, "vjepa2", 8, pixel=1.0),
+    "pixel-p8": Variant(8, "vjepa2", 2, pixel=1.0),
 }
 
 
@@ -110,7 +115,7 @@ def variant_pipeline(base: PipelineConfig, v: Variant) -> PipelineConfig:
     return dataclasses.replace(
         base,
         model=dataclasses.replace(base.model, encoder=encoder),
-        stage1=dataclasses.replace(base.stage1, epochs=v.epochs),
+        stage1=dataclasses.replace(base.stage1, epochs=v.epochs, pixel_weight=v.pixel),
     )
 
 
@@ -122,7 +127,11 @@ def train_stage1(pipeline: PipelineConfig, v: Variant, data: Path, run: Path) ->
     env = init_distributed("cpu")
     try:
         task = stage(1).task_class()(
-            pipeline, data=data, split="train", num_workers=1, mask_specs=MASKS[v.masks]
+            pipeline,
+            data=data,
+            split="train",
+            num_workers=1,
+            mask_specs=MASKS[v.masks],
         )
         # an interrupted run resumes from its last checkpoint; a finished one returns at once
         opts = LoopOptions(
@@ -130,7 +139,7 @@ def train_stage1(pipeline: PipelineConfig, v: Variant, data: Path, run: Path) ->
             resume=(run / "run.json").exists(),
             max_steps=v.max_steps,
             tensorboard=False,
-            extra_run_info={"masks": v.masks},
+            extra_run_info={"masks": v.masks, "pixel_weight": v.pixel},
         )
         run_training(task, pipeline, pipeline.stage1, env, opts)
     finally:

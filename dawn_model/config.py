@@ -372,12 +372,24 @@ class StageConfig:
 
 
 @dataclass
+class Stage1Config(StageConfig):
+    # weight of stage 1's pixel term (``dawn_model.train.stage1``: a decoder reconstructs every token's
+    # pixels from the student's tokens of the whole clip); 0 is the seed's V-JEPA objective alone
+    pixel_weight: float = 0.0
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        if self.pixel_weight < 0:
+            raise ValueError(f"pixel_weight = {self.pixel_weight} must be >= 0")
+
+
+@dataclass
 class PipelineConfig:
     name: str = "dawn"
     description: str = ""
     data: DataConfig = field(default_factory=DataConfig)
     model: ModelConfig = field(default_factory=ModelConfig)
-    stage1: StageConfig = field(default_factory=StageConfig)
+    stage1: Stage1Config = field(default_factory=Stage1Config)
     stage2: StageConfig = field(default_factory=StageConfig)
     stage3: StageConfig = field(default_factory=StageConfig)
     stage4: StageConfig = field(default_factory=StageConfig)

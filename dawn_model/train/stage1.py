@@ -9,6 +9,13 @@ target positions, averaged over the generators. The teacher follows the student 
 Masks are drawn for the global batch from (seed, step) and each rank takes its rows, so a DDP run sees
 the masks a single process with the same global batch would.
 
+``[stage1] pixel_weight`` > 0 adds a pixel term to the objective (not in the seed, off by default): the
+student also encodes the whole clip and a small decoder (``PixelDecoder``) rebuilds every token's tubelet
+from it, per-token normalised as MAE's targets are, weighted by ``pixel_weight`` in the total. It gives a
+from-scratch encoder a reason to keep what the masked-feature objective lets it drop: detail that no other
+part of the clip predicts (a lamp's colour), which a pretrained V-JEPA 2 start brings from large-scale
+data.
+
 ``init_encoder`` starts from pretrained V-JEPA 2 weights (``dawn_model.train.pretrained``): the student
 from them, and the EMA teacher from them too (from ``target_encoder`` of an official checkpoint), so the
 first step's targets are the pretrained model's features.
@@ -29,6 +36,7 @@ from dawn_data.window_dataset import WindowDataset, collate
 from dawn_model.config import ModelConfig, PipelineConfig
 from dawn_model.ema import ema_update
 from dawn_model.modules.encoder import VJEPA2Encoder
+from dawn_model.modules.layers import MLP
 from dawn_model.train.distributed import DistEnv
 from dawn_model.train.jepa_predictor import JepaPredictor, predictor_config_for
 from dawn_model.train.lineage import Parent, build_model, freeze_all_but, prefixed, teacher_from
@@ -41,13 +49,42 @@ from dawn_model.weights import load_encoder_weights
 MASK_STREAM = 1
 
 
-class JepaObjective(nn.Module):
-    """Student encoder + mask-token predictor; forward returns the stage-1 losses."""
+def tubelet_pixels(video: Tensor, tubelet: int, patch: int) -> Tensor:
+    """video (B, 3, T, H, W) -> each token's pixels (B, N, 3 * tubelet * patch^2), in the encoder's
+    row-major (t, h, w) token order, normalised per token (zero mean, unit variance) as MAE's targets."""
+    b, c, t, h, w = video.shape
+    x = video.reshape(b, c, t // tubelet, tubelet, h // patch, patch, w // patch, patch)
+    x = x.permute(0, 2, 4, 6, 1, 3, 5, 7).reshape(b, (t // tubelet) * (h // patch) * (w // patch), -1)
+    mean, var = x.mean(dim=-1, keepdim=True), x.var(dim=-1, keepdim=True)
+    return (x - mean) / (var + 1e-6) ** 0.5
 
-    def __init__(self, encoder: VJEPA2Encoder, predictor: JepaPredictor) -> None:
+
+class PixelDecoder(nn.Module):
+    """Student tokens of the whole clip (B, N, enc_dim) -> each token's tubelet pixels (B, N, pixels)."""
+
+    def __init__(self, encoder_dim: int, pixels: int) -> None:
+        super().__init__()
+        self.mlp = MLP(encoder_dim, 4 * encoder_dim, pixels)
+
+    def forward(self, tokens: Tensor) -> Tensor:
+        return self.mlp(tokens)
+
+
+class JepaObjective(nn.Module):
+    """Student encoder + mask-token predictor (+ the pixel decoder); forward returns the stage-1 losses."""
+
+    def __init__(
+        self,
+        encoder: VJEPA2Encoder,
+        predictor: JepaPredictor,
+        pixel_decoder: PixelDecoder | None = None,
+        pixel_weight: float = 0.0,
+    ) -> None:
         super().__init__()
         self.encoder = encoder
         self.predictor = predictor
+        self.pixel_decoder = pixel_decoder
+        self.pixel_weight = pixel_weight
 
     def forward(
         self,
@@ -67,8 +104,14 @@ class JepaObjective(nn.Module):
             loss = (pred.float() - feats.float()).abs().mean()
             out[f"jepa_mask{m}"] = loss
             losses.append(loss)
-        out["total"] = torch.stack(losses).mean()
-        out["jepa"] = out["total"]
+        out["jepa"] = torch.stack(losses).mean()
+        out["total"] = out["jepa"]
+        if self.pixel_decoder is not None:
+            cfg = self.encoder.cfg
+            target = tubelet_pixels(video, cfg.tubelet_size, cfg.patch_size)  # (B, N, pixels)
+            rec = self.pixel_decoder(self.encoder(video))  # (B, N, pixels)
+            out["pixel"] = (rec.float() - target.float()).pow(2).mean()
+            out["total"] = out["total"] + self.pixel_weight * out["pixel"]
         return out
 
 
@@ -124,8 +167,13 @@ class Stage1Task(Task):
             predictor_config_for(pipeline.model.encoder, len(mask_specs)), enc.cfg.dim
         )
         self.mask_specs = mask_specs
+        pixel_weight = self.pixel_weight = cfg.pixel_weight
+        self.pixel_decoder = None
+        if pixel_weight > 0:
+            e = enc.cfg
+            self.pixel_decoder = PixelDecoder(e.dim, 3 * e.tubelet_size * e.patch_size**2)
         freeze_all_but(self.model, [enc])
-        self.train_module = JepaObjective(enc, self.predictor)
+        self.train_module = JepaObjective(enc, self.predictor, self.pixel_decoder, pixel_weight)
         self.collate = collate
         self.num_workers = num_workers
         self.find_unused_parameters = False
@@ -134,6 +182,8 @@ class Stage1Task(Task):
         self.model.to(device)
         self.teacher.to(device)
         self.predictor.to(device)
+        if self.pixel_decoder is not None:
+            self.pixel_decoder.to(device)
 
     def inputs(self, batch: Any, step: int, env: DistEnv, seed: int) -> dict[str, Any]:
         video = clip_tensor(batch["clip"], env.device)  # (B, 3, T, H, W)
@@ -159,7 +209,10 @@ class Stage1Task(Task):
         return {**self.carried_teacher, **prefixed("encoder", self.teacher)}
 
     def extra_state(self) -> dict[str, Tensor]:
-        return prefixed("jepa_predictor", self.predictor)
+        extra = prefixed("jepa_predictor", self.predictor)
+        if self.pixel_decoder is not None:
+            extra.update(prefixed("pixel_decoder", self.pixel_decoder))
+        return extra
 
     def load_state(self, teacher: dict[str, Tensor], extra: dict[str, Tensor]) -> None:
         enc = {k[len("encoder.") :]: v for k, v in teacher.items() if k.startswith("encoder.")}
@@ -167,6 +220,9 @@ class Stage1Task(Task):
         self.carried_teacher = {k: v for k, v in teacher.items() if not k.startswith("encoder.")}
         pred = {k[len("jepa_predictor.") :]: v for k, v in extra.items() if k.startswith("jepa_predictor.")}
         self.predictor.load_state_dict(pred)
+        if self.pixel_decoder is not None:
+            pix = {k[len("pixel_decoder.") :]: v for k, v in extra.items() if k.startswith("pixel_decoder.")}
+            self.pixel_decoder.load_state_dict(pix)
 
     def describe(self) -> dict[str, Any]:
         from dawn_data.latent_cache import dataset_fingerprint
@@ -181,6 +237,7 @@ class Stage1Task(Task):
             "parent": self.parent.record(),
             "pretrained": self.pretrained,
             "jepa_predictor": vars(self.predictor.cfg),
+            "pixel_weight": self.pixel_weight,
         }
 
     @property

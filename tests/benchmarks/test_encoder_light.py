@@ -42,6 +42,7 @@ def test_each_variant_changes_only_what_it_names(name: str) -> None:
     assert cfg.model.encoder.dim == (v.dim or base.model.encoder.dim)
     assert cfg.model.encoder.tubelet_size == (v.tubelet or base.model.encoder.tubelet_size)
     assert cfg.stage1.epochs == v.epochs
+    assert cfg.stage1.pixel_weight == v.pixel
     assert cfg.model.resampler == base.model.resampler and cfg.stage2 == base.stage2
     assert v.masks in bench.MASKS
 
