@@ -14,6 +14,8 @@ of signalised junctions only and puts the encoder beside readers of the raw pixe
   the lamp at all when the pixels are handed to it whole; and on a fixed random projection, as wide as
   the pipeline's encoder, of the anchor frame's 16-px patches and of the two-frame 16-px tubelets the
   encoder embeds: what a linear embedding of that width can keep before any training;
+* trained runs (`--run NAME=RUN`, a stage-2 or later run): its encoder's tokens and its resampler's z,
+  what the planner is given, each read by the same token reader;
 * the variants (`--variants`): stage 1 of the pipeline trained on `--train-data` (the demo's corpus) with
   the patch size, width, tubelet, mask generators, pixel term and epochs of each row (`VARIANTS`), and
   untrained encoders (one step at the warm-up's first learning rate) as the floor a training objective
@@ -167,6 +169,29 @@ def cache_complete(cache: Path) -> bool:
     return manifest.exists() and bool(json.loads(manifest.read_text(encoding="utf-8")).get("complete"))
 
 
+def cache_of_other_run(cache: Path, run: Path) -> bool:
+    """Whether `cache` was begun from another run's checkpoint than `run` (a name given again to
+    another run): such a cache is removed and built anew."""
+    manifest = cache / "manifest.json"
+    if not manifest.exists():
+        return False
+    path = str(json.loads(manifest.read_text(encoding="utf-8")).get("checkpoint", {}).get("path", ""))
+    return not path.startswith(str(run.resolve()))
+
+
+def named_runs(specs: list[str]) -> dict[str, Path]:
+    """``--run NAME=RUN`` arguments -> {NAME: RUN}; ValueError for a malformed or repeated one."""
+    runs: dict[str, Path] = {}
+    for spec in specs:
+        name, sep, path = spec.partition("=")
+        if not sep or not name or not path or "/" in name:
+            raise ValueError(f"--run takes NAME=RUN (a name without '/', then a run folder), got {spec!r}")
+        if name in runs:
+            raise ValueError(f"--run name {name!r} given twice")
+        runs[name] = Path(path)
+    return runs
+
+
 def raw_patches(frames: np.ndarray, patch: int) -> np.ndarray:
     """(B, N, 3 * patch^2) float32 patches of (B, 3, H, W) uint8 frames, in the encoder's row-major order."""
     b, c, h, w = frames.shape
@@ -195,7 +220,19 @@ def main() -> None:
     )
     ap.add_argument("--reader-epochs", type=int, default=8, help="epochs of each reader per fold")
     ap.add_argument("--no-controls", action="store_true", help="leave out the CNN and raw-patch readers")
+    ap.add_argument(
+        "--run",
+        action="append",
+        default=[],
+        metavar="NAME=RUN",
+        help="a trained stage-2 (or later) run: read its encoder's tokens and its resampler's z, what the "
+        "planner is given, of the probe corpus (repeatable)",
+    )
     args = ap.parse_args()
+    try:
+        runs = named_runs(args.run)
+    except ValueError as e:
+        ap.error(str(e))
     names = [n for n in args.variants.split(",") if n]
     unknown = [n for n in names if n not in VARIANTS]
     if unknown:
@@ -271,6 +308,22 @@ def main() -> None:
             partial(lp.TokenReader, *tokens.shape[1:]),
             (lp.standardise(tokens),),
         )
+    for name, run in runs.items():
+        for level, field, what in (("encoder", "dense", "encoder tokens"), ("resampler", "z", "resampler z")):
+            cache = args.out / "caches" / f"run-{name}-{level}"
+            if cache_of_other_run(cache, run):
+                shutil.rmtree(cache)
+            if not cache_complete(cache):
+                build_cache(
+                    ds.root, run, level, cache, dtype="fp32", precision="fp32", device="cpu", progress=False
+                )
+            tokens = lp.cache_tokens(cache, scenes, field)
+            row(
+                f"run `{name}`, {what}",
+                f"{what} of {run}",
+                partial(lp.TokenReader, *tokens.shape[1:]),
+                (lp.standardise(tokens),),
+            )
     print(f"\n{time.perf_counter() - t0:.0f} s")
 
 

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -55,3 +56,23 @@ def test_only_a_finished_cache_counts_as_done(tmp_path) -> None:
     assert not bench.cache_complete(cache)  # interrupted: built again
     (cache / "manifest.json").write_text(json.dumps({"complete": True}))
     assert bench.cache_complete(cache)
+
+
+def test_named_runs_parse_and_refuse_malformed_ones() -> None:
+    assert bench.named_runs(["demo=demo_out/runs/stage2", "p8=/x/y"]) == {
+        "demo": Path("demo_out/runs/stage2"),
+        "p8": Path("/x/y"),
+    }
+    for bad in (["demo"], ["=runs/x"], ["demo="], ["a/b=runs/x"], ["a=x", "a=y"]):
+        with pytest.raises(ValueError):
+            bench.named_runs(bad)
+
+
+def test_a_cache_of_another_run_is_not_taken_for_this_ones(tmp_path) -> None:
+    cache, run, other = tmp_path / "cache", tmp_path / "runs" / "a", tmp_path / "runs" / "b"
+    assert not bench.cache_of_other_run(cache, run)  # nothing there yet
+    cache.mkdir()
+    manifest = {"complete": True, "checkpoint": {"path": str((run / "final").resolve())}}
+    (cache / "manifest.json").write_text(json.dumps(manifest))
+    assert not bench.cache_of_other_run(cache, run)
+    assert bench.cache_of_other_run(cache, other)
