@@ -103,31 +103,31 @@ class WorldPredictor(nn.Module):
 
     def _embedded(
         self, z: Tensor, c: Tensor | None, action: Tensor | None, steps: int
-    ) -> tuple[Tensor | None, tuple[Tensor, Tensor], Tensor | None]:
-        """What the time blocks of ``steps`` steps add to their tokens, computed once for all of them:
-        the condition tokens (B, Nc, dim), the latent tokens' slot (1, Nz, dim) and kind (dim,), and
-        poses 1 .. min(steps, H) of the action in the latents' dtype (B, S, 3); None where there is no
-        such input. Every sum is taken in the order the model was trained with, so that a rollout
-        rounds exactly as before."""
+    ) -> tuple[Tensor | None, Tensor | None]:
+        """What the time blocks of ``steps`` steps take from c and the action, prepared once for all of
+        them: the condition tokens (B, Nc, dim) and poses 1 .. min(steps, H) in the latents' dtype
+        (B, S, 3); None where there is no such input."""
         cond = None if c is None else self.cond_in(c) + self.kind[self.KIND_CONDITION]
-        latent = (self.slot, self.kind[self.KIND_LATENT])  # added one after the other, as trained
         poses = None if action is None or steps == 0 else action[:, :steps].to(z.dtype)
-        return cond, latent, poses
+        return cond, poses
 
     def _block(
-        self, step: int, z_t: Tensor, embedded: tuple[Tensor | None, tuple[Tensor, Tensor], Tensor | None]
+        self, step: int, z_t: Tensor, embedded: tuple[Tensor | None, Tensor | None]
     ) -> tuple[Tensor, int]:
-        """Tokens of time block `step` (B, n, dim) and the index of its first latent token."""
-        cond, latent, poses = embedded
+        """Tokens of time block `step` (B, n, dim) and the index of its first latent token.
+
+        The slot and kind sums and each pose's embedding are taken per block, as the model was trained:
+        one sum or one product shared by all blocks rounds its gradients differently, and a different
+        rounding trains a different model."""
+        cond, poses = embedded
         parts = []
         if step == 0 and cond is not None:
             parts.append(cond)
         start = sum(p.shape[1] for p in parts)
-        parts.append(self.latent_in(z_t) + latent[0] + latent[1])
+        parts.append(self.latent_in(z_t) + self.slot + self.kind[self.KIND_LATENT])
         if poses is not None and step < poses.shape[1]:
-            # pose step+1 drives the transition z_step -> z_step+1; embedded one at a time, as trained
-            # (one matrix product over all poses rounds differently)
-            parts.append(self.action_in(poses[:, step : step + 1]) + self.kind[self.KIND_ACTION])
+            pose = poses[:, step : step + 1]  # pose step+1 drives the transition z_step -> z_step+1
+            parts.append(self.action_in(pose) + self.kind[self.KIND_ACTION])
         return torch.cat(parts, dim=1), start
 
     def _check(self, z: Tensor, action: Tensor | None) -> None:
