@@ -101,33 +101,16 @@ class WorldPredictor(nn.Module):
             block.attn.proj.weight.data.div_((2.0 * i) ** 0.5)
             block.mlp.fc2.weight.data.div_((2.0 * i) ** 0.5)
 
-    def _embedded(
-        self, z: Tensor, c: Tensor | None, action: Tensor | None, steps: int
-    ) -> tuple[Tensor | None, Tensor | None]:
-        """What the time blocks of ``steps`` steps take from c and the action, prepared once for all of
-        them: the condition tokens (B, Nc, dim) and poses 1 .. min(steps, H) in the latents' dtype
-        (B, S, 3); None where there is no such input."""
-        cond = None if c is None else self.cond_in(c) + self.kind[self.KIND_CONDITION]
-        poses = None if action is None or steps == 0 else action[:, :steps].to(z.dtype)
-        return cond, poses
-
-    def _block(
-        self, step: int, z_t: Tensor, embedded: tuple[Tensor | None, Tensor | None]
-    ) -> tuple[Tensor, int]:
-        """Tokens of time block `step` (B, n, dim) and the index of its first latent token.
-
-        The slot and kind sums and each pose's embedding are taken per block, as the model was trained:
-        one sum or one product shared by all blocks rounds its gradients differently, and a different
-        rounding trains a different model."""
-        cond, poses = embedded
+    def _block(self, step: int, z_t: Tensor, c: Tensor | None, action: Tensor | None) -> tuple[Tensor, int]:
+        """Tokens of time block `step` (B, n, dim) and the index of its first latent token."""
         parts = []
-        if step == 0 and cond is not None:
-            parts.append(cond)
+        if step == 0 and c is not None:
+            parts.append(self.cond_in(c) + self.kind[self.KIND_CONDITION])
         start = sum(p.shape[1] for p in parts)
         parts.append(self.latent_in(z_t) + self.slot + self.kind[self.KIND_LATENT])
-        if poses is not None and step < poses.shape[1]:
-            pose = poses[:, step : step + 1]  # pose step+1 drives the transition z_step -> z_step+1
-            parts.append(self.action_in(pose) + self.kind[self.KIND_ACTION])
+        if action is not None and step < action.shape[1]:
+            pose = action[:, step : step + 1]  # pose step+1 drives the transition z_step -> z_step+1
+            parts.append(self.action_in(pose.to(z_t.dtype)) + self.kind[self.KIND_ACTION])
         return torch.cat(parts, dim=1), start
 
     def _check(self, z: Tensor, action: Tensor | None) -> None:
@@ -154,11 +137,10 @@ class WorldPredictor(nn.Module):
         self._check(z, action)
         steps = future.shape[1]
         inputs = [z] + [future[:, s] for s in range(steps - 1)]
-        embedded = self._embedded(z, c, action, steps)
         tokens, times, starts = [], [], []
         offset = 0
         for s, z_s in enumerate(inputs):
-            block, start = self._block(s, z_s, embedded)
+            block, start = self._block(s, z_s, c, action)
             tokens.append(block)
             starts.append(offset + start)
             times.append(torch.full((block.shape[1],), s, device=z.device))
@@ -181,11 +163,10 @@ class WorldPredictor(nn.Module):
         past: list[KV | None] = [None] * len(self.blocks)
         outputs = []
         z_s = z
-        embedded = self._embedded(z, c, action, steps)
         # every token of a block is at the block's time: one (1, head_dim) row of the tables per step
         cos_all, sin_all = self._rope(torch.arange(steps, device=z.device))  # (steps, head_dim)
         for s in range(steps):
-            x, start = self._block(s, z_s, embedded)
+            x, start = self._block(s, z_s, c, action)
             cos, sin = cos_all[s : s + 1], sin_all[s : s + 1]
             for i, blk in enumerate(self.blocks):
                 x, past[i] = self._run_block(blk, x, cos, sin, None, past[i])
