@@ -107,7 +107,7 @@ class Parent:
             return
         tensors = load_file(str(weights))
         for name in modules:
-            part = {k[len(name) + 1 :]: v for k, v in tensors.items() if k.startswith(name + ".")}
+            part = unprefixed(name, tensors)
             if not part:
                 raise DawnDataError(self.path, f"holds no {name} weights for this stage to start from")
             module = getattr(model, name)
@@ -125,8 +125,7 @@ class Parent:
 
     def teacher_part(self, prefix: str) -> dict[str, Tensor]:
         """The teacher tensors under ``prefix.`` with the prefix removed."""
-        p = prefix + "."
-        return {k[len(p) :]: v for k, v in self.teacher.items() if k.startswith(p)}
+        return unprefixed(prefix, self.teacher)
 
     def record(self) -> dict[str, Any] | None:
         if self.path is None:
@@ -156,6 +155,12 @@ def prefixed(prefix: str, module: nn.Module | None) -> dict[str, Tensor]:
     if module is None:
         return {}
     return {f"{prefix}.{k}": v for k, v in module.state_dict().items()}
+
+
+def unprefixed(prefix: str, tensors: dict[str, Tensor]) -> dict[str, Tensor]:
+    """The tensors under ``prefix.`` with the prefix removed: what ``prefixed`` stored for one module."""
+    p = prefix + "."
+    return {k[len(p) :]: v for k, v in tensors.items() if k.startswith(p)}
 
 
 def freeze_all_but(model: nn.Module, trained: list[nn.Module]) -> None:

@@ -39,7 +39,7 @@ from dawn_model.modules.encoder import VJEPA2Encoder
 from dawn_model.modules.layers import MLP
 from dawn_model.train.distributed import DistEnv
 from dawn_model.train.jepa_predictor import JepaPredictor, predictor_config_for
-from dawn_model.train.lineage import Parent, build_model, freeze_all_but, prefixed, teacher_from
+from dawn_model.train.lineage import Parent, build_model, freeze_all_but, prefixed, teacher_from, unprefixed
 from dawn_model.train.loop import Task
 from dawn_model.train.masks import VJEPA2_MASKS, BlockMaskSpec, multiblock_masks, step_rng
 from dawn_model.train.pretrained import read_pretrained
@@ -215,14 +215,11 @@ class Stage1Task(Task):
         return extra
 
     def load_state(self, teacher: dict[str, Tensor], extra: dict[str, Tensor]) -> None:
-        enc = {k[len("encoder.") :]: v for k, v in teacher.items() if k.startswith("encoder.")}
-        self.teacher.load_state_dict(enc)
+        self.teacher.load_state_dict(unprefixed("encoder", teacher))
         self.carried_teacher = {k: v for k, v in teacher.items() if not k.startswith("encoder.")}
-        pred = {k[len("jepa_predictor.") :]: v for k, v in extra.items() if k.startswith("jepa_predictor.")}
-        self.predictor.load_state_dict(pred)
+        self.predictor.load_state_dict(unprefixed("jepa_predictor", extra))
         if self.pixel_decoder is not None:
-            pix = {k[len("pixel_decoder.") :]: v for k, v in extra.items() if k.startswith("pixel_decoder.")}
-            self.pixel_decoder.load_state_dict(pix)
+            self.pixel_decoder.load_state_dict(unprefixed("pixel_decoder", extra))
 
     def describe(self) -> dict[str, Any]:
         from dawn_data.latent_cache import dataset_fingerprint

@@ -25,7 +25,7 @@ from dawn_model.modules.action_head import ActionHead
 from dawn_model.modules.denoiser import PROPOSAL, ActionDenoiser
 from dawn_model.modules.resampler import ResamplerDecoder
 from dawn_model.train.latent_stage import LatentStageTask
-from dawn_model.train.lineage import freeze_all_but, prefixed, teacher_from
+from dawn_model.train.lineage import freeze_all_but, prefixed, teacher_from, unprefixed
 from dawn_model.train.planning import PlanningTargets, denoise_step
 
 
@@ -74,8 +74,7 @@ class ResamplerObjective(nn.Module):
     def load_stage_modules(self, extra: dict[str, Tensor]) -> None:
         """Load the stage modules from a checkpoint's extra tensors (``extra.safetensors``)."""
         for name, module in self.stage_modules().items():
-            p = name + "."
-            module.load_state_dict({k[len(p) :]: v for k, v in extra.items() if k.startswith(p)})
+            module.load_state_dict(unprefixed(name, extra))
 
     def forward(
         self,
@@ -166,7 +165,7 @@ class Stage2Task(LatentStageTask):
 
     def load_state(self, teacher: dict[str, Tensor], extra: dict[str, Tensor]) -> None:
         super().load_state(teacher, extra)
-        own = {k[len("resampler.") :]: v for k, v in teacher.items() if k.startswith("resampler.")}
+        own = unprefixed("resampler", teacher)
         if own:
             self.teacher.load_state_dict(own)
         self.objective.load_stage_modules(extra)
