@@ -169,16 +169,6 @@ def cache_complete(cache: Path) -> bool:
     return manifest.exists() and bool(json.loads(manifest.read_text(encoding="utf-8")).get("complete"))
 
 
-def cache_of_other_run(cache: Path, run: Path) -> bool:
-    """Whether `cache` was begun from another run's checkpoint than `run` (a name given again to
-    another run): such a cache is removed and built anew."""
-    manifest = cache / "manifest.json"
-    if not manifest.exists():
-        return False
-    path = str(json.loads(manifest.read_text(encoding="utf-8")).get("checkpoint", {}).get("path", ""))
-    return not path.startswith(str(run.resolve()))
-
-
 def named_runs(specs: list[str]) -> dict[str, Path]:
     """``--run NAME=RUN`` arguments -> {NAME: RUN}; ValueError for a malformed or repeated one."""
     runs: dict[str, Path] = {}
@@ -311,12 +301,19 @@ def main() -> None:
     for name, run in runs.items():
         for level, field, what in (("encoder", "dense", "encoder tokens"), ("resampler", "z", "resampler z")):
             cache = args.out / "caches" / f"run-{name}-{level}"
-            if cache_of_other_run(cache, run):
-                shutil.rmtree(cache)
-            if not cache_complete(cache):
-                build_cache(
-                    ds.root, run, level, cache, dtype="fp32", precision="fp32", device="cpu", progress=False
-                )
+            # a cache of these weights is resumed or kept; one of other weights (a name given again to
+            # another run) is rewritten
+            build_cache(
+                ds.root,
+                run,
+                level,
+                cache,
+                dtype="fp32",
+                precision="fp32",
+                device="cpu",
+                overwrite=True,
+                progress=False,
+            )
             tokens = lp.cache_tokens(cache, scenes, field)
             row(
                 f"run `{name}`, {what}",

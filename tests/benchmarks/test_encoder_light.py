@@ -67,12 +67,3 @@ def test_named_runs_parse_and_refuse_malformed_ones() -> None:
         with pytest.raises(ValueError):
             bench.named_runs(bad)
 
-
-def test_a_cache_of_another_run_is_not_taken_for_this_ones(tmp_path) -> None:
-    cache, run, other = tmp_path / "cache", tmp_path / "runs" / "a", tmp_path / "runs" / "b"
-    assert not bench.cache_of_other_run(cache, run)  # nothing there yet
-    cache.mkdir()
-    manifest = {"complete": True, "checkpoint": {"path": str((run / "final").resolve())}}
-    (cache / "manifest.json").write_text(json.dumps(manifest))
-    assert not bench.cache_of_other_run(cache, run)
-    assert bench.cache_of_other_run(cache, other)
