@@ -141,7 +141,7 @@ def run_stage(
     """Train a stage; returns the summary line on the main rank. ``pipeline``: a TOML path or a
     ``PipelineConfig`` (the trained ablations build one per variant)."""
     from dawn_model.config import PipelineConfig, load_pipeline
-    from dawn_model.train.distributed import init_distributed, shutdown
+    from dawn_model.train.distributed import barrier, init_distributed, shutdown
     from dawn_model.train.loop import LoopOptions, run_training
 
     if isinstance(pipeline, PipelineConfig):
@@ -161,6 +161,9 @@ def run_stage(
             extra_run_info=source,
         )
         result = run_training(task, cfg, cfg.stage(stage), env, opts)
+        # ranks tear their process group down together: a gloo rank that destroys it while another
+        # still finishes its run can abort ("terminate called without an active exception")
+        barrier(env)
     finally:
         shutdown(env)
     if not env.is_main:
