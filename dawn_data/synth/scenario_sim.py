@@ -56,6 +56,7 @@ class ScenarioRunner:
         self.walker_d0 = [np.array([w["d0"] for w in c.walkers]) for c in plan.crossings]
         self.first_delay = [min((w["delay"] for w in c.walkers), default=0.0) for c in plan.crossings]
         self.overtake = ["behind"] * len(plan.stopped)  # behind -> overtaking -> done
+        self.noticed = [math.nan] * len(plan.stopped)  # when the ego's driver first saw it close
         self.cut_trigger = [math.nan] * len(plan.cutins)
         self.cut_s = [np.full(n_fine, c.s) for c in plan.cutins]
         self.cut_d = [np.full(n_fine, c.d_park) for c in plan.cutins]
@@ -100,7 +101,7 @@ class ScenarioRunner:
             if self.yield_[k]:
                 obstacles.append((near_edge - 1.0, 0.0))
         for k, car in enumerate(self.plan.stopped):
-            obstacles.extend(self._stopped(k, car, ego, front, onc_s, onc_len, onc_v))
+            obstacles.extend(self._stopped(k, car, t, ego, front, onc_s, onc_len, onc_v))
         for k in range(len(self.plan.cutins)):
             gap = self._cut_in(k, f, t, seen, front, ego.v)
             if gap is not None:
@@ -125,9 +126,13 @@ class ScenarioRunner:
             )
             self.walker_d[k][f, j] = min(w["d0"] + w["speed"] * walked, far)
 
-    def _stopped(self, k, car, ego, front, onc_s, onc_len, onc_v) -> list[tuple[float, float]]:
+    def _stopped(self, k, car, t, ego, front, onc_s, onc_len, onc_v) -> list[tuple[float, float]]:
         length = car.size[0]
         gap_front = car.s - length / 2 - front
+        if not np.isfinite(self.noticed[k]) and gap_front <= car.notice:
+            self.noticed[k] = t
+        if not np.isfinite(self.noticed[k]) or t < self.noticed[k] + self.plan.reaction:
+            return []  # not yet taken in
         if self.overtake[k] == "overtaking":
             if ego.s_rear > ego.offset_path[-1][1]:
                 self.overtake[k], ego.offset_path, ego.v_cap = "done", None, math.inf

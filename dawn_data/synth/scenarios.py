@@ -12,22 +12,24 @@ world is exactly the plain one):
 * `pedestrian`: zebra crossings; pedestrians waiting on the right verge step onto the crossing
   when the ego is a random distance away, and the ego yields until they have left its half of
   the road.
-* `stopped`: a car stopped in the ego lane with its hazard lights blinking; the ego stops behind
-  it, and overtakes through the oncoming lane when the oncoming traffic leaves a gap.
+* `stopped`: a car stopped in the ego lane with its hazard lights blinking, in view from far away;
+  the ego's driver takes it in NOTICE_M before it (drawn per car), stops behind it, and overtakes
+  through the oncoming lane when the oncoming traffic leaves a gap.
 * `cutin`: a car parked on the right shoulder indicates and pulls out into the ego lane when the
   ego is a random distance away; the ego then follows it.
 
 Every random quantity (where a log's sites are, the light phases, the trigger distances, the
-driver's reaction time) is drawn from its own generator seeded by (seed, index), apart from the
-plain world's, so history and ego status cannot tell when an event comes: only the image can.
+driver's reaction time and notice distances) is drawn from its own generator seeded by (seed,
+index), apart from the plain world's, so history and ego status cannot tell when an event comes:
+only the image can.
 Log i holds family i mod (k + 1) of the k switched on, the last being none (a plain log with its
 lead vehicle), at sites spaced along the road.
 
 The ego driver reacts to what a scenario shows after a reaction time (REACTION_S, drawn per log):
-it acts on a light's state, a pedestrian stepping out or a parked car pulling out as they were that
-long ago, as a human driver does. So the camera shows an event before the ego's own motion does;
-without it the ego's speed and acceleration would announce every event at the instant it happens.
-A car stopped in the lane is in view from far away and needs no such delay. Pedestrians step out
+it acts on a light's state, a pedestrian stepping out, a parked car pulling out or a stopped car
+coming within its notice distance as they were that long ago, as a human driver does. So the camera
+shows an event before the ego's own motion does; without it the ego's speed and acceleration would
+announce every event at the instant it happens. Pedestrians step out
 only in front of a car that can still stop comfortably after that delay, and a parked car pulls out
 only when the ego, keeping its speed that long, leaves it room.
 
@@ -67,6 +69,11 @@ SIGNAL_HEAD = (1.4, 4.0, 0.5)  # width, height, depth of the lamp housing, m: re
 SIGNAL_HEAD_BOTTOM = 4.4  # m above the ground
 LAMP_SIZE = 1.05  # side of each lamp, m
 REACTION_S = (0.8, 1.5)  # range of the ego driver's perception-reaction time, s (drawn per log)
+# How close (from its rear bumper to the ego's front) a car standing in the lane is when the ego's
+# driver takes it in, drawn per car. Its hazard lights are in the image from 150 m; a driver that
+# answered from there would brake so gently, so early, that the ego's own deceleration told an
+# ego-status planner of the car as soon as the camera did.
+NOTICE_M = (45.0, 55.0)
 
 
 def parse_scenarios(value: str | Iterable[str] | None) -> tuple[str, ...]:
@@ -144,6 +151,7 @@ class StoppedCar:
     d: float
     size: tuple[float, float, float]
     blink_phase: float
+    notice: float = math.inf  # the ego's driver takes it in when this close to its rear bumper, m
 
 
 @dataclass
@@ -206,6 +214,8 @@ def plan_scenarios(
     # its own generator, so that the sites are where they were before drivers had a reaction time
     reaction = float(np.random.default_rng([0x5CE7_8EAC, seed, index]).uniform(*REACTION_S))
     plan = ScenarioPlan(family, reaction)
+    # when a driver takes in a car standing in its lane has its own generator: the sites stay put
+    notice = np.random.default_rng([0x5CE7_0071, seed, index])
     s = s_start + rng.uniform(35.0, 80.0)
     while s < s_start + reach:
         if family == "light":
@@ -226,7 +236,13 @@ def plan_scenarios(
         elif family == "stopped":
             size = car_size(rng)
             plan.stopped.append(
-                StoppedCar(s, -lane_width / 2 + rng.uniform(-0.2, 0.2), size, rng.uniform(0, 1))
+                StoppedCar(
+                    s,
+                    -lane_width / 2 + rng.uniform(-0.2, 0.2),
+                    size,
+                    rng.uniform(0, 1),
+                    notice=float(notice.uniform(*NOTICE_M)),
+                )
             )
         else:
             size = car_size(rng)

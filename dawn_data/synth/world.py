@@ -290,6 +290,7 @@ class SynthLog:
     scenario: str | None = None  # the log's scenario family (dawn_data.synth.scenarios), None: plain
     signals: list = field(default_factory=list)  # scenarios.Signal, states filled per step
     crossings: list = field(default_factory=list)  # scenarios.Crossing
+    stopped: list = field(default_factory=list)  # scenarios.StoppedCar
     families: np.ndarray | None = None  # (N,) the family in play at every step; None without scenarios
     reaction: float = 0.0  # s: the ego driver's reaction time to scenario events (scenarios.REACTION_S)
 
@@ -760,6 +761,7 @@ def simulate_log(
         scenario=plan.family,
         signals=plan.signals,
         crossings=plan.crossings,
+        stopped=plan.stopped,
         families=families_at,
         reaction=plan.reaction,
     )

@@ -365,30 +365,42 @@ def _diverges(a, b) -> int | None:
     return int(differ[0]) if len(differ) else None
 
 
-def test_the_ego_reacts_to_a_light_change_only_after_its_reaction_time(monkeypatch):
-    """Cut the event off: the same log with its lights held green drives exactly as the real one
-    until one reaction time after the light first leaves green, so nothing in the ego's motion
-    shows the change before the camera has shown it that long."""
+def _cut_off(monkeypatch, family: str, indices: range, edit):
+    """Each log of `indices` (all of `family`) beside the same log whose scenario plan `edit` changed
+    (the event cut off): (log, the first step where their egos differ) for those that differ."""
     import dawn_data.synth.world as world
 
     real_plan = world.plan_scenarios
 
-    def always_green(*args, **kwargs):
+    def edited(*args, **kwargs):
         plan = real_plan(*args, **kwargs)
-        for sig in plan.signals:
-            sig.green, sig.red = 1e9, 0.0
+        edit(plan)
         return plan
 
-    checked = 0
-    for index in range(0, 200, 5):  # light logs: family index mod 5 == 0
+    for index in indices:
         log = simulate_log(5, index, SECONDS, 10.0, "all")
-        assert log.scenario == "light" and 0.8 <= log.reaction <= 1.5
+        assert log.scenario == family
         with monkeypatch.context() as m:
-            m.setattr(world, "plan_scenarios", always_green)
-            green = simulate_log(5, index, SECONDS, 10.0, "all")
-        step = _diverges(log, green)
-        if step is None:  # it went through on green every time
-            continue
+            m.setattr(world, "plan_scenarios", edited)
+            other = simulate_log(5, index, SECONDS, 10.0, "all")
+        step = _diverges(log, other)
+        if step is not None:
+            yield log, step
+
+
+def test_the_ego_reacts_to_a_light_change_only_after_its_reaction_time(monkeypatch):
+    """Cut the event off: the same log with its lights held green drives exactly as the real one
+    until one reaction time after the light first leaves green, so nothing in the ego's motion
+    shows the change before the camera has shown it that long."""
+
+    def always_green(plan) -> None:
+        for sig in plan.signals:
+            sig.green, sig.red = 1e9, 0.0
+
+    checked = 0
+    # light logs: family index mod 5 == 0; one that went through on green every time is not yielded
+    for log, step in _cut_off(monkeypatch, "light", range(0, 200, 5), always_green):
+        assert 0.8 <= log.reaction <= 1.5
         times = np.arange(-log.reaction, SECONDS, 0.01)
         first_change = min(
             (next((t for t in times if sig.state(t)[0] != "green"), math.inf) for sig in log.signals),
@@ -401,29 +413,37 @@ def test_the_ego_reacts_to_a_light_change_only_after_its_reaction_time(monkeypat
     assert checked >= 3
 
 
+def test_the_ego_answers_a_stopped_car_only_a_reaction_time_after_it_comes_within_notice(monkeypatch):
+    """The same log whose driver never takes its stopped car in drives exactly as the real one until
+    one reaction time after the car first comes within its notice distance: before that, nothing in
+    the ego's motion shows the car that the camera has shown from far away."""
+
+    def unnoticed(plan) -> None:
+        for car in plan.stopped:
+            car.notice = -math.inf
+
+    checked = 0
+    for log, step in _cut_off(monkeypatch, "stopped", range(2, 60, 5), unnoticed):
+        s_front = np.array([_along(log, i)[0] for i in range(log.n)]) + EGO_LENGTH / 2
+        within = [np.flatnonzero(car.s - car.size[0] / 2 - s_front <= car.notice) for car in log.stopped]
+        first = min(int(w[0]) for w in within if len(w))
+        # the sample before the first one whose ego is within notice distance
+        assert step / log.hz > (first - 1) / log.hz + log.reaction - 1e-6
+        assert 40.0 < log.stopped[0].notice < 60.0
+        checked += 1
+    assert checked >= 5
+
+
 def test_the_ego_yields_only_after_it_has_seen_a_pedestrian_step_out(monkeypatch):
     """The same log without pedestrians drives exactly as the real one until one reaction time after
     the first pedestrian leaves the verge (the trigger alone, unseen, changes nothing)."""
-    import dawn_data.synth.world as world
 
-    real_plan = world.plan_scenarios
-
-    def nobody(*args, **kwargs):
-        plan = real_plan(*args, **kwargs)
+    def nobody(plan) -> None:
         for cr in plan.crossings:
             cr.walkers = []
-        return plan
 
     checked = 0
-    for index in range(1, 60, 5):  # pedestrian logs
-        log = simulate_log(5, index, SECONDS, 10.0, "all")
-        assert log.scenario == "pedestrian"
-        with monkeypatch.context() as m:
-            m.setattr(world, "plan_scenarios", nobody)
-            empty = simulate_log(5, index, SECONDS, 10.0, "all")
-        step = _diverges(log, empty)
-        if step is None:
-            continue
+    for log, step in _cut_off(monkeypatch, "pedestrian", range(1, 60, 5), nobody):
         walkers = [t for t in log.tracks if t.role == "pedestrian"]
         lateral = np.array([[log.road.project(t.states[i, :2])[1] for i in range(log.n)] for t in walkers])
         moved = np.flatnonzero(np.abs(lateral - lateral[:, :1]).max(axis=0) > 1e-6)
