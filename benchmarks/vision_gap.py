@@ -6,7 +6,8 @@ privileged MLP (the same network given the true scenario state at the anchor: li
 line distance, pedestrians, stopped and joining vehicles; eval/privileged.py) on the train logs and
 prints, for the held-out (test) windows of each scenario family and overall, both MLPs' L2@3s
 (UniAD convention: the error of the 3.0 s pose) and the gap: how much lower the privileged MLP's
-error is, the information a planner can only get from the image.
+error is, the information a planner can only get from the image; then the light windows split by
+what the anchor shows (the nearest light's phase, and whether the ego is waiting or moving).
 
     python benchmarks/vision_gap.py [--logs 40] [--seconds 20] [--seed 0] [--epochs 300]
         [--ensemble N] [--dataset PATH [--future 12]] [--blank-images]
@@ -47,6 +48,18 @@ HISTORY, FUTURE, POSES = 4, 8, 8  # 2 s of history, 4 s of future at 2 Hz (NAVSI
 def _blank(log, i: int, camera, yaw_offset: float = 0.0) -> np.ndarray:
     """A black frame of the camera's size, in place of ``render.render``."""
     return np.zeros((camera.height, camera.width, 3), dtype=np.uint8)
+
+
+def light_phase(scene) -> str:
+    """What the anchor shows of a light window's nearest stop line ahead, and whether the ego waits."""
+    lights = scene.lights[np.isfinite(scene.lights[:, 0])] if len(scene.lights) else scene.lights
+    ahead = lights[(lights[:, 0] > 0.0) & (np.abs(lights[:, 1]) < 10.0)] if len(lights) else lights
+    if not len(ahead):
+        return "none ahead"
+    red, flashing, amber = ahead[np.argmin(ahead[:, 0])][2:5]
+    phase = "red" if red else "flashing green" if flashing else "amber" if amber else "steady green"
+    stopped = float(np.hypot(*scene.velocity)) < 0.5
+    return f"{phase}, {'waiting' if stopped else 'moving'}"
 
 
 def main() -> None:
@@ -150,6 +163,19 @@ def main() -> None:
     ok = all(gaps[f] >= 0.30 for f in GAP_FAMILIES if f in gaps)
     print()
     print(f"target (gap >= 30 % on {', '.join(GAP_FAMILIES)}): {'met' if ok else 'missed'}")
+    light = groups.get("light", [])
+    if light:
+        print()
+        print("light windows by what the anchor shows of the nearest stop line ahead (L2@3s, m)")
+        print("| light | windows | ego-status MLP | privileged MLP | gap |")
+        print("|---|---:|---:|---:|---:|")
+        by_phase: dict[str, list[int]] = {}
+        for i in light:
+            by_phase.setdefault(light_phase(test[i]), []).append(i)
+        for phase, idx in sorted(by_phase.items()):
+            part = [test[i] for i in idx]
+            e, p = l2_at(plans["ego-status MLP"][idx], part), l2_at(plans["privileged MLP"][idx], part)
+            print(f"| {phase} | {len(idx)} | {e:.2f} | {p:.2f} | {100 * (1.0 - p / e):.0f} % |")
 
 
 if __name__ == "__main__":
