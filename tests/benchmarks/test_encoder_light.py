@@ -66,4 +66,3 @@ def test_named_runs_parse_and_refuse_malformed_ones() -> None:
     for bad in (["demo"], ["=runs/x"], ["demo="], ["a/b=runs/x"], ["a=x", "a=y"]):
         with pytest.raises(ValueError):
             bench.named_runs(bad)
-
