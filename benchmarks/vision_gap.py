@@ -39,7 +39,7 @@ from dawn_data.synth import get_writer, render
 from dawn_data.windows import build_index
 from dawn_model.eval.baselines import EgoStatusMLP, constant_velocity_scenes
 from dawn_model.eval.families import GAP_FAMILIES, family_groups, l2_at
-from dawn_model.eval.privileged import PrivilegedMLP
+from dawn_model.eval.privileged import SCENARIO_FEATURES, PrivilegedMLP, scenario_state
 from dawn_model.eval.scenes import load_scenes
 
 HISTORY, FUTURE, POSES = 4, 8, 8  # 2 s of history, 4 s of future at 2 Hz (NAVSIM's horizon)
@@ -51,12 +51,12 @@ def _blank(log, i: int, camera, yaw_offset: float = 0.0) -> np.ndarray:
 
 
 def light_phase(scene) -> str:
-    """What the anchor shows of a light window's nearest stop line ahead, and whether the ego waits."""
-    lights = scene.lights[np.isfinite(scene.lights[:, 0])] if len(scene.lights) else scene.lights
-    ahead = lights[(lights[:, 0] > 0.0) & (np.abs(lights[:, 1]) < 10.0)] if len(lights) else lights
-    if not len(ahead):
+    """What the anchor shows of a light window's nearest stop line ahead (the one the privileged MLP
+    reads), and whether the ego waits."""
+    f = dict(zip(SCENARIO_FEATURES, scenario_state(scene)))
+    if not f["light_present"]:
         return "none ahead"
-    red, flashing, amber = ahead[np.argmin(ahead[:, 0])][2:5]
+    red, flashing, amber = f["light_red"], f["light_flashing"], f["light_amber"]
     phase = "red" if red else "flashing green" if flashing else "amber" if amber else "steady green"
     stopped = float(np.hypot(*scene.velocity)) < 0.5
     return f"{phase}, {'waiting' if stopped else 'moving'}"

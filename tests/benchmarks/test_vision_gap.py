@@ -6,7 +6,7 @@ import dataclasses
 
 import numpy as np
 
-from dawn_model.eval.scenes import Scene
+from dawn_model.eval.scenes import Boxes, Scene
 from tests.fixtures.benchmark_scripts import load_benchmark
 
 bench = load_benchmark("vision_gap")
@@ -24,7 +24,7 @@ def _scene(speed: float, lights: list[list[float]]) -> Scene:
         acceleration=np.zeros(2),
         yaw_rate=0.0,
         command=1,
-        agents=[],
+        agents=[Boxes.empty()],
         maps={},
         route=np.zeros((1, 3)),
         speeds=np.full(12, speed),
