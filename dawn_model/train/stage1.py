@@ -167,13 +167,12 @@ class Stage1Task(Task):
             predictor_config_for(pipeline.model.encoder, len(mask_specs)), enc.cfg.dim
         )
         self.mask_specs = mask_specs
-        pixel_weight = self.pixel_weight = cfg.pixel_weight
         self.pixel_decoder = None
-        if pixel_weight > 0:
+        if cfg.pixel_weight > 0:
             e = enc.cfg
             self.pixel_decoder = PixelDecoder(e.dim, 3 * e.tubelet_size * e.patch_size**2)
         freeze_all_but(self.model, [enc])
-        self.train_module = JepaObjective(enc, self.predictor, self.pixel_decoder, pixel_weight)
+        self.train_module = JepaObjective(enc, self.predictor, self.pixel_decoder, cfg.pixel_weight)
         self.collate = collate
         self.num_workers = num_workers
         self.find_unused_parameters = False
@@ -234,7 +233,7 @@ class Stage1Task(Task):
             "parent": self.parent.record(),
             "pretrained": self.pretrained,
             "jepa_predictor": vars(self.predictor.cfg),
-            "pixel_weight": self.pixel_weight,
+            "pixel_weight": self.train_module.pixel_weight,
         }
 
     @property
