@@ -6,9 +6,9 @@ Layout, as the NAVSIM devkit expects it under its OPENSCENE_DATA_ROOT and NUPLAN
     sensor_blobs/SPLIT/LOG/CAM_*/TOKEN.jpg    the eight cameras of every frame
     maps/LOCATION/9.17.1937/map.gpkg          nuPlan-style GeoPackage with the road polygons
 
-SPLIT is `trainval` for most logs and `test` for the last quarter. Frame dicts carry the fields
-of real OpenScene logs: ego pose (translation + wxyz quaternion, 4x4 matrices), ego-frame
-dynamics, the one-hot driving command (left, forward, right, unknown), camera calibration
+SPLIT is `trainval` for most logs and `test` for the last quarter (or the last `test_logs`).
+Frame dicts carry the fields of real OpenScene logs: ego pose (translation + wxyz quaternion, 4x4
+matrices), ego-frame dynamics, the one-hot driving command (left, forward, right, unknown), camera calibration
 relative to the lidar, and 3D boxes in the ego frame. The synthetic world records no point
 clouds: `lidar_path` names where the merged point cloud would be, no file is written there.
 
@@ -93,10 +93,24 @@ def token(seed: int, *key: object) -> str:
     return hashlib.sha256(text.encode()).hexdigest()[:16]
 
 
-def split_of(index: int, logs: int) -> str:
-    """`trainval` or `test`: the last ~25 % of the logs (at least one when logs >= 2) are test."""
-    n_test = 0 if logs < 2 else max(1, round(logs * TEST_FRACTION))
+def split_of(index: int, logs: int, test_logs: int | None = None) -> str:
+    """`trainval` or `test`: the last `test_logs` logs are test, by default the last ~25 % (at least one
+    when logs >= 2). Which logs a corpus holds does not depend on it: log i is the same whatever the split."""
+    n_test = (0 if logs < 2 else max(1, round(logs * TEST_FRACTION))) if test_logs is None else test_logs
     return "test" if index >= logs - n_test else "trainval"
+
+
+def parse_test_logs(value: int | str | None, logs: int) -> int | None:
+    """The `test_logs` writer option (a string from the command line) as a count of logs, checked."""
+    if value is None:
+        return None
+    try:
+        n = int(value)
+    except ValueError:
+        raise ValueError(f"test_logs must be a whole number, got {value!r}") from None
+    if not 0 <= n < logs:
+        raise ValueError(f"test_logs must leave at least one of the {logs} logs for training, got {n}")
+    return n
 
 
 def log_name(log: SynthLog, seed: int, frames: int) -> str:
@@ -474,6 +488,7 @@ def write(
     seconds: float = 20.0,
     seed: int = 0,
     scenarios: str = "",
+    test_logs: int | str | None = None,
     *,
     workers: int = 1,
     progress: Progress | None = None,
@@ -481,6 +496,8 @@ def write(
     """Write `logs` synthetic logs of `seconds` each as a NAVSIM / OpenScene corpus at `out`.
 
     `scenarios`: the world's scenario families, e.g. 'light,pedestrian' or 'all' (none by default).
+    `test_logs`: how many of the last logs go to the `test` split (default: a quarter), so that a
+    larger held-out set leaves the training logs as they were.
     `workers`: processes rendering the logs' images (the same files whatever the number);
     `progress(done, total)` is called as logs finish.
 
@@ -489,9 +506,10 @@ def write(
     """
     if logs < 1:
         raise ValueError(f"logs must be at least 1, got {logs}")
+    n_test = parse_test_logs(test_logs, logs)
     out = Path(out)
     with staged_folder(out) as tmp:
-        _write_corpus(tmp, logs, seconds, seed, scenarios, workers, progress)
+        _write_corpus(tmp, logs, seconds, seed, scenarios, workers, progress, n_test)
 
 
 def _write_corpus(
@@ -502,6 +520,7 @@ def _write_corpus(
     scenarios: str = "",
     workers: int = 1,
     progress: Progress | None = None,
+    test_logs: int | None = None,
 ) -> None:
     sims = [simulate_log(seed, i, seconds, SIM_HZ, scenarios) for i in range(logs)]
     rig = camera_rig()
@@ -510,7 +529,7 @@ def _write_corpus(
         by_location.setdefault(log.map_location, []).append(i)
     images = []
     for i, log in enumerate(sims):
-        split = split_of(i, logs)
+        split = split_of(i, logs, test_logs)
         frames_count = len(range(0, log.n, FRAME_STRIDE))
         name = log_name(log, seed, frames_count)
         members = by_location[log.map_location]

@@ -109,6 +109,37 @@ def test_split_sizes(logs, n_test):
     assert splits == ["trainval"] * (logs - n_test) + ["test"] * n_test
 
 
+@pytest.mark.parametrize("logs, test_logs", [(4, 0), (4, 3), (60, 30)])
+def test_split_with_test_logs(logs, test_logs):
+    splits = [split_of(i, logs, test_logs) for i in range(logs)]
+    assert splits == ["trainval"] * (logs - test_logs) + ["test"] * test_logs
+
+
+def test_more_test_logs_leave_the_training_logs_as_they_were(tmp_path, corpus):
+    held_out = tmp_path / "held-out"
+    write(held_out, logs=LOGS, seconds=SECONDS, seed=SEED, test_logs="2")
+    split = {p.stem: p.parent.name for p in _pickles(held_out)}
+    default = {p.stem: p for p in _pickles(corpus)}
+    assert sorted(split) == sorted(default)
+    assert sorted(split.values()) == ["test", "test", "trainval"]
+    (train,) = [name for name, s in split.items() if s == "trainval"]
+    assert default[train].parent.name == "trainval"
+    pkl = held_out / "navsim_logs" / "trainval" / f"{train}.pkl"
+    assert pkl.read_bytes() == default[train].read_bytes()
+    images = (corpus / "sensor_blobs" / "trainval" / train).rglob("*.jpg")
+    blobs = sorted(p.relative_to(corpus) for p in images)
+    assert blobs and all((held_out / b).read_bytes() == (corpus / b).read_bytes() for b in blobs)
+
+
+@pytest.mark.parametrize(
+    "value, message", [("a", "whole number"), ("3", "at least one"), ("-1", "at least one")]
+)
+def test_bad_test_logs_are_refused_before_anything_is_written(tmp_path, value, message):
+    with pytest.raises(ValueError, match=message):
+        write(tmp_path / "corpus", logs=LOGS, seconds=SECONDS, seed=SEED, test_logs=value)
+    assert not list(tmp_path.iterdir())
+
+
 def test_frame_fields(corpus, sims):
     for pkl in _pickles(corpus):
         frames = load_pickle(pkl)
