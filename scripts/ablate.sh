@@ -7,7 +7,7 @@ set -euo pipefail
 OUT=${DEMO_OUT:-demo_out}
 PIPELINE=${DEMO_PIPELINE:-pipelines/demo.toml}
 # stage-4 epochs of each of the 18 variants (the demo's own stage 4 trains 24), sized so that the run fits
-# 45 minutes on 2 CPU cores after the demo (estimated 31 minutes: see the README); two variants train at a
+# 45 minutes on 2 CPU cores after the demo (about 36 minutes: see the README); two variants train at a
 # time, one thread each (these small models train faster that way than one at a time on two threads)
 EPOCHS=${ABLATE_EPOCHS:-12}
 JOBS=${ABLATE_JOBS:-2}

@@ -6,7 +6,10 @@
 #   eval:  PDMS (re-implementation, NAVSIM v1.1) and nuScenes open-loop metrics beside the baselines, ablations, pictures
 set -euo pipefail
 OUT=${DEMO_OUT:-demo_out}
-LOGS=${DEMO_LOGS:-40}
+LOGS=${DEMO_LOGS:-60}
+# the last TEST_LOGS logs are held out: 30 give every scenario family six test logs, where a quarter of
+# 40 gave two and the per-family figures moved by tens of points with which two they were
+TEST_LOGS=${DEMO_TEST_LOGS:-30}
 SECONDS_PER_LOG=${DEMO_SECONDS:-20}
 PIPELINE=${DEMO_PIPELINE:-pipelines/demo.toml}
 WORKERS=${DEMO_WORKERS:-2}
@@ -21,8 +24,9 @@ DATA="$OUT/datasets/navsim"
 # the scenario world: signalised stop lines, zebra crossings, hazard-light stopped cars and cut-ins, whose
 # outcome only the camera shows (plain logs in between); DEMO_SCENARIOS= gives the plain world
 SCENARIOS=${DEMO_SCENARIOS-all}
-step "synthetic corpora: NAVSIM/OpenScene ($LOGS logs x ${SECONDS_PER_LOG} s) and nuScenes (4 logs), scenarios: ${SCENARIOS:-none}"
-dawn-data synth navsim --out "$OUT/raw/navsim" --logs "$LOGS" --seconds "$SECONDS_PER_LOG" --seed 0 --scenarios "$SCENARIOS" --workers "$WORKERS"
+step "synthetic corpora: NAVSIM/OpenScene ($LOGS logs x ${SECONDS_PER_LOG} s, the last $TEST_LOGS held out) and nuScenes (4 logs), scenarios: ${SCENARIOS:-none}"
+dawn-data synth navsim --out "$OUT/raw/navsim" --logs "$LOGS" --seconds "$SECONDS_PER_LOG" --seed 0 --scenarios "$SCENARIOS" \
+  --workers "$WORKERS" -O test_logs="$TEST_LOGS"
 dawn-data synth nuscenes --out "$OUT/raw/nuscenes" --logs 4 --seconds "$SECONDS_PER_LOG" --seed 1 --scenarios "$SCENARIOS" --workers "$WORKERS"
 
 step "convert both to the unified dataset (2 Hz, 256x128 video for the CPU-sized model)"
