@@ -9,13 +9,16 @@ prints, for the held-out (test) windows of each scenario family and overall, bot
 error is, the information a planner can only get from the image; then the light windows split by
 what the anchor shows (the nearest light's phase, and whether the ego is waiting or moving).
 
-    python benchmarks/vision_gap.py [--logs 40] [--seconds 20] [--seed 0] [--epochs 300]
-        [--ensemble N] [--dataset PATH [--future 12]] [--blank-images]
+    python benchmarks/vision_gap.py [--logs 40] [--test-logs N] [--train-logs N] [--seconds 20]
+        [--seed 0] [--epochs 300] [--ensemble N] [--dataset PATH [--future 12]] [--blank-images]
 
 `--ensemble N` trains each MLP with N seeds (seed, seed + 1, ...) and scores the mean of their plans,
 printing the single seeds' range beside it: how much of a gap is the MLPs' training noise.
 `--dataset` scores an existing converted scenario dataset instead of synthesising one (e.g.
 `demo_out/datasets/navsim`, indexed by `make demo` with 12 future frames: `--future 12`).
+`--test-logs N` holds out the last N logs (default: a quarter), as `make demo` holds out 30 of its 60;
+`--train-logs N` trains the MLPs on the first N training logs only (in log order, so that the
+families stay balanced), so that one held-out set measures the gap for several training-set sizes.
 `--blank-images` writes black camera frames instead of rendering them: neither MLP reads a pixel,
 so the figures are the same and a corpus ten times the demo's (`--logs 400`, where each family has
 80 logs instead of 8) takes minutes; the synthesis then runs in this one process.
@@ -62,9 +65,21 @@ def light_phase(scene) -> str:
     return f"{phase}, {'waiting' if stopped else 'moving'}"
 
 
+def first_logs(scenes: list, n: int) -> list:
+    """The scenes of the first ``n`` logs in log-id order (a synthetic log's id starts with its capture
+    time, which grows with its index, so the families, which take the logs in turn, stay balanced)."""
+    logs = sorted({s.log_id for s in scenes})
+    if not 0 < n <= len(logs):
+        raise SystemExit(f"--train-logs {n}: the corpus has {len(logs)} training logs")
+    keep = set(logs[:n])
+    return [s for s in scenes if s.log_id in keep]
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--logs", type=int, default=40)
+    ap.add_argument("--test-logs", type=int, default=None, help="held-out logs: the last N (default: 1/4)")
+    ap.add_argument("--train-logs", type=int, default=None, help="train on the first N training logs only")
     ap.add_argument("--seconds", type=float, default=20.0)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--epochs", type=int, default=300)
@@ -103,6 +118,7 @@ def main() -> None:
                 seconds=args.seconds,
                 seed=args.seed,
                 scenarios="all",
+                test_logs=args.test_logs,
                 workers=synth_workers,
             )
         t1 = time.perf_counter()
@@ -112,6 +128,8 @@ def main() -> None:
         if not (ds.root / "index" / windows_filename(HISTORY, args.future, 1)).exists():
             build_index(ds, HISTORY, args.future, 1)
         train = load_scenes(ds, split="train", history=HISTORY, future=args.future)
+        if args.train_logs is not None:
+            train = first_logs(train, args.train_logs)
         test = load_scenes(ds, split="test", history=HISTORY, future=args.future)
         t2 = time.perf_counter()
         seeds = range(args.seed, args.seed + args.ensemble)
@@ -132,6 +150,7 @@ def main() -> None:
         if args.dataset is not None
         else f"{args.logs} NAVSIM logs of {args.seconds:g} s, seed {args.seed}, scenarios all"
         + (", blank images" if args.blank_images else "")
+        + (f", MLPs trained on the first {args.train_logs} training logs" if args.train_logs else "")
     )
     each = f"mean plan of {args.ensemble} seeds per MLP" if args.ensemble > 1 else f"MLP seed {args.seed}"
     print(

@@ -46,3 +46,15 @@ def test_light_phase_reads_the_nearest_stop_line_ahead_and_whether_the_ego_waits
     assert bench.light_phase(empty) == "none ahead"
     unknown = [[np.nan, np.nan, 1.0, 0.0, 0.0]]  # a light whose stop line the source does not give
     assert bench.light_phase(_scene(7.0, unknown)) == "none ahead"
+
+
+def test_first_logs_keeps_whole_logs_in_log_order() -> None:
+    scenes = [
+        dataclasses.replace(_scene(5.0, []), log_id=log, window_id=f"{log}/{k}")
+        for log in ("2018.06.26.10", "2018.06.26.08", "2018.06.26.09")
+        for k in range(3)
+    ]
+    kept = bench.first_logs(scenes, 2)
+    assert sorted({s.log_id for s in kept}) == ["2018.06.26.08", "2018.06.26.09"]
+    assert len(kept) == 6
+    assert [s.window_id for s in bench.first_logs(scenes, 3)] == [s.window_id for s in scenes]
