@@ -261,6 +261,10 @@ class LossConfig:
     regression: float = 1.0
     velocity: float = 0.5
     yaw: float = 0.5
+    # the regression term's units: "metres" (the far poses, whose errors are largest, dominate it) or
+    # "normaliser": each pose's x / y error over the trajectory normaliser's per-pose std, so a near pose
+    # weighs as much as a far one, as the ego-status MLP's standardised outputs do (not in the seed)
+    regression_units: Literal["metres", "normaliser"] = "metres"
     world: float = 1.0
     world_distance: Literal["l1", "mse", "smooth_l1"] = "l1"
     reconstruction: float = 1.0

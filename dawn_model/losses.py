@@ -59,10 +59,13 @@ def planning_loss(
     dt: float,
     mask: Tensor | None = None,
     winner: Tensor | None = None,
+    pose_std: Tensor | None = None,
 ) -> dict[str, Tensor]:
     """pred (B, M, H, 3) metres, logits (B, M), gt (B, H, 3) metres (NaN where missing), mask (B, H).
 
     winner (B,): the mode to train towards the ground truth; None assigns it winner-take-all.
+    pose_std (H, 3): with ``cfg.regression_units = "normaliser"``, the per-pose scales the regression
+    term's x / y errors are divided by.
 
     Returns ``total`` and its terms ``classification``, ``regression``, ``velocity``, ``yaw`` (unweighted)
     plus ``winner`` (B,) and ``l2`` (mean planar error of the winner, metres, for logging).
@@ -73,7 +76,12 @@ def planning_loss(
         winner = assign_modes(pred.detach(), gt, valid)
     best = pred[torch.arange(pred.shape[0], device=pred.device), winner]  # (B, H, 3)
     cls = F.cross_entropy(logits.float(), winner)
-    reg = masked_mean(distance(best[..., :2], gt[..., :2], "l1").sum(-1), valid)
+    reg_err = distance(best[..., :2], gt[..., :2], "l1")  # (B, H, 2) metres
+    if cfg.regression_units == "normaliser":
+        if pose_std is None:
+            raise ValueError("regression_units = 'normaliser' needs the normaliser's per-pose std")
+        reg_err = reg_err / pose_std[..., :2].to(reg_err.dtype)
+    reg = masked_mean(reg_err.sum(-1), valid)
     # a velocity needs both ends: the previous pose (the anchor for the first) and this one
     prev_valid = torch.cat((torch.ones_like(valid[:, :1]), valid[:, :-1]), dim=1)
     vel_err = distance(velocities(best, dt), velocities(gt, dt), "l1").sum(-1)  # (B, H)

@@ -49,6 +49,7 @@ class PlanningTargets:
             m.cfg.trajectory.dt,
             self.valid,
             self.assigned,
+            m.normalizer.std,
         )
 
     def nearest_mode(self, hypothesis: ActionState) -> Tensor:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import pytest
 import torch
 
 from dawn_model.config import LossConfig
@@ -48,6 +49,22 @@ def test_terms_have_their_units_and_weights() -> None:
     torch.testing.assert_close(out["yaw"], torch.tensor(0.2))
     expect = cfg.regression * 0.4 + 0.5 * 0.2 + 0.5 * 0.2  # classification of a single mode is 0
     torch.testing.assert_close(out["total"], torch.tensor(expect))
+
+
+def test_regression_in_normaliser_units_weighs_each_pose_by_its_spread() -> None:
+    pred = GT.unsqueeze(1).clone()
+    pred[0, 0, :, 0] += torch.tensor([0.1, 0.2, 0.4, 0.8])  # longitudinal error growing with the horizon
+    std = torch.tensor([[1.0, 0.5, 0.1], [2.0, 1.0, 0.1], [4.0, 2.0, 0.1], [8.0, 4.0, 0.1]])
+    metres = planning_loss(pred, torch.zeros(1, 1), GT, LossConfig(), dt=0.5, pose_std=std)
+    torch.testing.assert_close(metres["regression"], torch.tensor(1.5 / 4))  # the std is not used
+    cfg = LossConfig(regression_units="normaliser")
+    scaled = planning_loss(pred, torch.zeros(1, 1), GT, cfg, dt=0.5, pose_std=std)
+    torch.testing.assert_close(scaled["regression"], torch.tensor(0.1))  # 0.1 std at every pose
+    # the other terms and the winner's L2 stay in metres
+    for key in ("velocity", "yaw", "l2"):
+        torch.testing.assert_close(scaled[key], metres[key])
+    with pytest.raises(ValueError, match="per-pose std"):
+        planning_loss(pred, torch.zeros(1, 1), GT, cfg, dt=0.5)
 
 
 def test_yaw_error_wraps_around() -> None:
