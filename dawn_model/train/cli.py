@@ -71,7 +71,10 @@ def train(
     ),
     out: Optional[Path] = typer.Option(None, "--out", help="Run folder (default runs/PIPELINE-stageN)."),
     resume: bool = typer.Option(
-        False, "--resume", help="Continue the run in --out from its last checkpoint."
+        False,
+        "--resume",
+        help="Continue the run in --out from its last checkpoint; refused when the configuration or the "
+        "inputs (dataset, cache, parent checkpoint) differ from the interrupted run's.",
     ),
     init: Optional[Path] = typer.Option(
         None,

@@ -154,8 +154,34 @@ def _scalars(out: dict[str, Any]) -> dict[str, float]:
     }
 
 
-def _check_run(run: Path, info: dict[str, Any], resume: bool) -> dict[str, Any] | None:
-    """Refuse to mix runs: a new run needs an empty folder, a resumed one the same stage and configuration."""
+# Lineage entries that name where an input was read from, not what it holds: a dataset, cache or checkpoint
+# moved to another folder is still the same input, and its fingerprint or sha256 says so.
+LOCATION_KEYS = frozenset({"path", "cache", "online"})
+
+
+def _identity(lineage: Any) -> Any:
+    """A task's lineage (``Task.describe``) without its folders: what a resumed run must match."""
+    if isinstance(lineage, dict):
+        return {k: _identity(v) for k, v in lineage.items() if k not in LOCATION_KEYS}
+    return lineage
+
+
+def _first_difference(old: Any, new: Any, at: str = "") -> tuple[str, Any, Any] | None:
+    """(dotted key, old value, new value) of the first entry that differs, None when none does."""
+    if isinstance(old, dict) and isinstance(new, dict):
+        for key in sorted(set(old) | set(new)):
+            found = _first_difference(old.get(key), new.get(key), f"{at}.{key}" if at else key)
+            if found is not None:
+                return found
+        return None
+    return None if old == new else (at, old, new)
+
+
+def _check_run(
+    run: Path, info: dict[str, Any], resume: bool, lineage: dict[str, Any] | None = None
+) -> dict[str, Any] | None:
+    """Refuse to mix runs: a new run needs an empty folder, a resumed one the same stage, configuration
+    and inputs (``lineage``: the dataset's fingerprint, the cache's and the parent checkpoint's sha256)."""
     path = run / RUN_FILE
     if not path.exists():
         if run.exists() and any(run.iterdir()) and not resume:
@@ -170,6 +196,18 @@ def _check_run(run: Path, info: dict[str, Any], resume: bool) -> dict[str, Any] 
         if old.get(key) != info.get(key):
             shown = "" if key == "pipeline" else f" ({old.get(key)!r} then, {info.get(key)!r} now)"
             raise DawnDataError(path, f"cannot resume: {key} differs from the interrupted run{shown}")
+    if lineage is not None:
+        # a run resumed on other data, another cache or another parent would mix two trainings in one
+        # set of weights; its checkpoints would name inputs they were only partly trained on
+        then = {k: old.get(k) for k in lineage}
+        found = _first_difference(_identity(then), _identity(lineage))
+        if found is not None:
+            key, was, now = found
+            raise DawnDataError(
+                path,
+                f"cannot resume: the inputs differ from the interrupted run's ({key}: {was!r} then, "
+                f"{now!r} now); choose a new --out",
+            )
     return old
 
 
@@ -201,6 +239,7 @@ def _run_training(
         )
     schedule = Schedule.from_stage(stage_cfg, per_epoch)
     total = schedule.total_steps
+    lineage = task.describe()
     info = {
         "stage": task.stage,
         "pipeline": to_dict(pipeline),
@@ -209,10 +248,10 @@ def _run_training(
         "steps_per_epoch": per_epoch,
         "global_batch": stage_cfg.batch_size * env.world_size,
         "samples": n,
-        **task.describe(),
+        **lineage,
         **opts.extra_run_info,
     }
-    old = _check_run(run, info, opts.resume) if env.is_main else None
+    old = _check_run(run, info, opts.resume, lineage) if env.is_main else None
     barrier(env)
     if (run / "final" / ckpt.STATE_FILE).exists() and opts.resume:
         return LoopResult(total, total, run / "final", {}, 0.0)

@@ -4,6 +4,7 @@ uninterrupted run; resuming refuses a changed configuration; the command line fa
 from __future__ import annotations
 
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -95,6 +96,17 @@ def test_stage4_resumed_mid_epoch_matches_and_refuses_changed_runs(
     changed.write_text(tiny_pipeline_text(stage4={"lr": 1e-3}))
     with pytest.raises(DawnDataError, match="pipeline differs from the interrupted run"):
         train_stage(4, run, cache=resampler_cache, init=stage3_run, resume=True, pipeline=changed)
+    # another parent: stage 3's earliest kept checkpoint, whose weights are not its final ones
+    earlier = ckpt.list_checkpoints(stage3_run)[0]
+    final = stage3_run / "final"
+    assert (earlier / ckpt.MODEL_FILE).read_bytes() != (final / ckpt.MODEL_FILE).read_bytes()
+    with pytest.raises(DawnDataError, match=r"inputs differ from the interrupted run's \(parent\.s"):
+        train_stage(4, run, cache=resampler_cache, init=earlier, resume=True)
+    # the same parent read from another folder is the same input
+    moved = tmp_path / "moved-stage3"
+    shutil.copytree(final, moved)
+    train_stage(4, run, cache=resampler_cache, init=moved, resume=True, max_steps=11)
+    assert len(losses(run)) == 11
     train_stage(4, run, cache=resampler_cache, init=stage3_run, resume=True)
     # diffusion noise and timesteps come from (seed, step), so the resumed steps repeat the uninterrupted ones
     assert losses(run) == losses(stage4_run)
@@ -135,3 +147,26 @@ def test_train_command_fails_with_one_line_and_plots(tmp_path, synth_dataset, re
     assert png.read_bytes()[:4] == b"\x89PNG"
     result = runner.invoke(app, ["plot-run", str(tmp_path)])
     assert result.exit_code == 1 and "no metrics recorded" in result.output
+
+
+def test_resume_compares_the_inputs_not_the_folders_they_were_read_from(tmp_path):
+    import json
+
+    from dawn_model.train.loop import RUN_FILE, _check_run
+
+    def lineage(folder: str, fingerprint: str) -> dict:
+        return {"data": {"path": folder, "fingerprint": fingerprint, "windows": 40}, "parent": None}
+
+    run = tmp_path / "run"
+    run.mkdir()
+    head = {"stage": 1, "pipeline": {"name": "tiny"}, "world_size": 1, "total_steps": 8, "global_batch": 4}
+    before = lineage("/data/a", "f0")
+    (run / RUN_FILE).write_text(json.dumps({**head, **before}), encoding="utf-8")
+    moved = lineage("/elsewhere/a", "f0")
+    assert _check_run(run, {**head, **moved}, True, moved)["data"]["fingerprint"] == "f0"
+    other = lineage("/data/a", "f1")
+    with pytest.raises(DawnDataError, match=r"data\.fingerprint: 'f0' then, 'f1' now"):
+        _check_run(run, {**head, **other}, True, other)
+    fewer = {**before, "data": {**before["data"], "windows": 39}}
+    with pytest.raises(DawnDataError, match=r"data\.windows: 40 then, 39 now"):
+        _check_run(run, {**head, **fewer}, True, fewer)
