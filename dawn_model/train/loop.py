@@ -200,7 +200,8 @@ def _check_run(
         # a run resumed on other data, another cache or another parent would mix two trainings in one
         # set of weights; its checkpoints would name inputs they were only partly trained on
         then = {k: old.get(k) for k in lineage}
-        found = _first_difference(_identity(then), _identity(lineage))
+        now = json.loads(json.dumps(lineage))  # as the run file holds it: tuples read back as lists
+        found = _first_difference(_identity(then), _identity(now))
         if found is not None:
             key, was, now = found
             raise DawnDataError(

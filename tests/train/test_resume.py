@@ -155,7 +155,8 @@ def test_resume_compares_the_inputs_not_the_folders_they_were_read_from(tmp_path
     from dawn_model.train.loop import RUN_FILE, _check_run
 
     def lineage(folder: str, fingerprint: str) -> dict:
-        return {"data": {"path": folder, "fingerprint": fingerprint, "windows": 40}, "parent": None}
+        data = {"path": folder, "fingerprint": fingerprint, "windows": 40}
+        return {"data": data, "parent": None, "blocks": (2, 4)}  # a tuple the run file holds as a list
 
     run = tmp_path / "run"
     run.mkdir()
