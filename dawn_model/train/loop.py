@@ -178,7 +178,7 @@ def _first_difference(old: Any, new: Any, at: str = "") -> tuple[str, Any, Any] 
 
 
 def _check_run(
-    run: Path, info: dict[str, Any], resume: bool, lineage: dict[str, Any] | None = None
+    run: Path, info: dict[str, Any], resume: bool, lineage: dict[str, Any]
 ) -> dict[str, Any] | None:
     """Refuse to mix runs: a new run needs an empty folder, a resumed one the same stage, configuration
     and inputs (``lineage``: the dataset's fingerprint, the cache's and the parent checkpoint's sha256)."""
@@ -196,19 +196,18 @@ def _check_run(
         if old.get(key) != info.get(key):
             shown = "" if key == "pipeline" else f" ({old.get(key)!r} then, {info.get(key)!r} now)"
             raise DawnDataError(path, f"cannot resume: {key} differs from the interrupted run{shown}")
-    if lineage is not None:
-        # a run resumed on other data, another cache or another parent would mix two trainings in one
-        # set of weights; its checkpoints would name inputs they were only partly trained on
-        then = {k: old.get(k) for k in lineage}
-        now = json.loads(json.dumps(lineage))  # as the run file holds it: tuples read back as lists
-        found = _first_difference(_identity(then), _identity(now))
-        if found is not None:
-            key, was, now = found
-            raise DawnDataError(
-                path,
-                f"cannot resume: the inputs differ from the interrupted run's ({key}: {was!r} then, "
-                f"{now!r} now); choose a new --out",
-            )
+    # a run resumed on other data, another cache or another parent would mix two trainings in one set of
+    # weights; its checkpoints would name inputs they were only partly trained on
+    then = {k: old.get(k) for k in lineage}
+    stored = json.loads(json.dumps(lineage))  # as the run file holds it: tuples read back as lists
+    found = _first_difference(_identity(then), _identity(stored))
+    if found is not None:
+        key, was, is_now = found
+        raise DawnDataError(
+            path,
+            f"cannot resume: the inputs differ from the interrupted run's ({key}: {was!r} then, "
+            f"{is_now!r} now); choose a new --out",
+        )
     return old
 
 
@@ -347,7 +346,18 @@ def _run_training(
             metrics = values
             done = step + 1
             if done % every == 0 or done == stop:
-                _save(task, optimizer, env, run, done, total, per_epoch, ckpt.step_dir(run, done), metrics)
+                _save(
+                    task,
+                    lineage,
+                    optimizer,
+                    env,
+                    run,
+                    done,
+                    total,
+                    per_epoch,
+                    ckpt.step_dir(run, done),
+                    metrics,
+                )
                 if env.is_main:
                     ckpt.prune_checkpoints(run, opts.keep_checkpoints)
             step = done
@@ -373,6 +383,7 @@ def _run_training(
 
 def _save(
     task: Task,
+    lineage: dict[str, Any],
     optimizer: torch.optim.Optimizer,
     env: DistEnv,
     run: Path,
@@ -391,7 +402,7 @@ def _save(
             "total_steps": total,
             "metrics": metrics,
             "rng": rng,
-            "lineage": task.describe(),
+            "lineage": lineage,  # the run's, described once: its inputs do not change while it trains
             "pipeline": json.loads((run / RUN_FILE).read_text(encoding="utf-8"))["pipeline"],
             "created_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
         }
