@@ -6,14 +6,19 @@ covers the resize: `dawn_data.image.cover_frame`), resized and encoded with the 
 encoder settings, in one process, timing nothing else: no index loading, metadata, Parquet or
 maps. `1w/bare` is conversion with one worker over that loop; `2w/1w` the two-worker speedup.
 
-Every timed run is a fresh Python process (libraries imported before the clock starts, the
-source's index and caches not loaded), so each pays what a `dawn-data convert` run pays,
-worker start-up included. While it runs, its process tree (converting process, workers) is
-sampled every 50 ms from /proc: `CPU s` sums the tree's CPU time; `PSS` is the peak total
-proportional set size (a shared page split between the processes that map it: the memory the
-tree occupies); `RSS` the peak plain sum of resident sizes, which counts every shared library
-once per process. Wall-clock rates depend on what else the machine runs: the load average at
-the runs' start is printed beside them, and CPU seconds are the figures to compare on a busy machine.
+Every run is a fresh Python process (libraries imported before the clock starts, the source's
+index and caches not loaded), so each pays what a `dawn-data convert` run pays, worker start-up
+included. Each configuration runs twice. The timed run is left alone: its `CPU s` is what the
+process and its workers (reaped when the pool shuts down) report of themselves. The memory run
+has its process tree (converting process, workers) sampled every 50 ms from /proc: `PSS` is the
+peak total proportional set size (a shared page split between the processes that map it: the
+memory the tree occupies); `RSS` the peak plain sum of resident sizes, which counts every shared
+library once per process. The sampling is kept out of the timed runs because it is not free:
+reading each process's /proc/PID/smaps_rollup every 50 ms costs about a tenth of a core per
+sampled process, taken from a two-worker run's two busy cores but from the idle second core of a
+one-worker run, so that timing it understated two workers' speedup. Wall-clock rates depend on
+what else the machine runs: the load average at the runs' start is printed beside them, and CPU
+seconds are the figures to compare on a busy machine.
 
     python benchmarks/convert.py [--sources nuscenes navsim] [--logs 8] [--seconds 20]
         [--image-size 1600x900] [--profile]
@@ -30,6 +35,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import resource
 import statistics
 import subprocess
 import sys
@@ -68,15 +74,22 @@ def _warm_imports(source: str) -> None:
         importlib.import_module(module)
 
 
+def _children_cpu_s() -> float:
+    """CPU seconds of this process's reaped children (conversion workers, once their pool shut down)."""
+    usage = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return usage.ru_utime + usage.ru_stime
+
+
 def run_convert(source: str, src: str, out: str, workers: int, size: tuple[int, int]) -> dict:
     from dawn_data.convert import ConvertOptions, convert
 
     opts = ConvertOptions(width=size[0], height=size[1])
-    c0, t0 = time.process_time(), time.perf_counter()
+    c0, k0, t0 = time.process_time(), _children_cpu_s(), time.perf_counter()
     summary = convert(source, Path(src), Path(out), options=opts, workers=workers)
     return {
         "seconds": time.perf_counter() - t0,
         "cpu_self": time.process_time() - c0,
+        "cpu_children": _children_cpu_s() - k0,
         "frames": summary.frames,
     }
 
@@ -101,7 +114,7 @@ def run_bare(source: str, src: str, out: str, workers: int, size: tuple[int, int
         seconds += time.perf_counter() - t0
         cpu += time.process_time() - c0
         n += len(frames)
-    return {"seconds": seconds, "cpu_self": cpu, "frames": n}
+    return {"seconds": seconds, "cpu_self": cpu, "cpu_children": 0.0, "frames": n}
 
 
 def child_main(spec: str) -> None:
@@ -178,7 +191,10 @@ class TreeSampler(threading.Thread):
             self.sample()
 
 
-def measure(kind: str, source: str, src: Path, out: Path, workers: int, size: tuple[int, int]) -> dict:
+def measure(
+    kind: str, source: str, src: Path, out: Path, workers: int, size: tuple[int, int], sample: bool
+) -> dict:
+    """One run in a fresh process: timed alone (`sample` False), or with its memory sampled (True)."""
     job = {"kind": kind, "source": source, "src": str(src), "out": str(out), "workers": workers, "size": size}
     env = dict(os.environ, PYTHONUNBUFFERED="1")
     proc = subprocess.Popen(
@@ -190,38 +206,45 @@ def measure(kind: str, source: str, src: Path, out: Path, workers: int, size: tu
     )
     if proc.stdout.readline().strip() != "READY":
         raise RuntimeError(f"{kind} run of {source} did not start")
-    sampler = TreeSampler(proc.pid)
+    sampler = TreeSampler(proc.pid) if sample else None
     base = _memory_kib(proc.pid)
     load = os.getloadavg()[0]
-    sampler.start()
+    if sampler:
+        sampler.start()
     proc.stdin.write("go\n")
     proc.stdin.flush()
     line = proc.stdout.readline()
-    sampler.sample()
-    sampler.stop.set()
-    sampler.join()
+    if sampler:
+        sampler.sample()
+        sampler.stop.set()
+        sampler.join()
     proc.wait()
     if proc.returncode or not line.startswith("RESULT "):
         raise RuntimeError(f"{kind} run of {source} with {workers} worker(s) failed (exit {proc.returncode})")
     result = json.loads(line[len("RESULT ") :])
-    result["cpu"] = result["cpu_self"] + sum(sampler.cpu.values())
-    result.update(
-        peak_rss_mib=sampler.peak_rss / 1024,
-        peak_pss_mib=sampler.peak_pss / 1024,
-        base_pss_mib=base[1] / 1024,
-        processes=sampler.processes,
-        load=load,
-    )
+    result["cpu"] = result["cpu_self"] + result["cpu_children"]
+    result.update(load=load, base_pss_mib=base[1] / 1024)
+    if sampler:
+        result.update(
+            peak_rss_mib=sampler.peak_rss / 1024,
+            peak_pss_mib=sampler.peak_pss / 1024,
+            processes=sampler.processes,
+        )
     return result
 
 
 def median_run(repeat: int, kind: str, source: str, src: Path, out: Path, workers: int, size) -> dict:
-    """`measure` `repeat` times (a fresh output folder each); every figure is the median over them."""
-    runs = []
+    """`repeat` timed runs and `repeat` memory runs (a fresh output folder each): time and CPU figures
+    are the timed runs' medians, memory figures the memory runs'."""
+    timed, sampled = [], []
     for k in range(max(1, repeat)):
-        target = out if k == 0 else out.with_name(f"{out.name}-{k}")
-        runs.append(measure(kind, source, src, target, workers, size))
-    return {key: statistics.median(r[key] for r in runs) for key in runs[0]}
+        timed.append(measure(kind, source, src, out.with_name(f"{out.name}-t{k}"), workers, size, False))
+        sampled.append(measure(kind, source, src, out.with_name(f"{out.name}-m{k}"), workers, size, True))
+    result = {key: statistics.median(r[key] for r in timed) for key in timed[0]}
+    for key in ("peak_rss_mib", "peak_pss_mib", "processes"):
+        result[key] = statistics.median(r[key] for r in sampled)
+    result["sampled_seconds"] = statistics.median(r["seconds"] for r in sampled)
+    return result
 
 
 # ---------------------------------------------------------------------------------------------
@@ -291,11 +314,10 @@ def profile(source: str, src: Path, out: Path, size: tuple[int, int]) -> dict[st
 
 
 def worker_start_seconds() -> float:
-    """Wall time from nothing to a spawned conversion worker that has run a task."""
+    """Wall time from nothing to a conversion worker (started as conversion starts it) that has run a task."""
     code = (
         "import time, concurrent.futures as cf; from dawn_data import convert as c; t0 = time.perf_counter();"
-        "p = cf.ProcessPoolExecutor(1, mp_context=c._pool_context(), initializer=c._worker_init);"
-        "p.submit(int).result(); print(time.perf_counter() - t0); p.shutdown()"
+        "p = c._start_pool(1); p.submit(int).result(); print(time.perf_counter() - t0); p.shutdown()"
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     return float(out.stdout.strip().splitlines()[-1])
@@ -306,21 +328,23 @@ def worker_start_seconds() -> float:
 
 HEADER = (
     f"{'source':<11} {'frames':>6} | {'1 worker':>9} {'2 workers':>9} {'bare loop':>9} | {'1w/bare':>7} "
-    f"{'2w/1w':>5} | {'CPU s: 1w':>9} {'2w':>5} {'bare':>5} {'1w/bare':>7} {'2w bound':>8} | "
+    f"{'2w/1w':>5} {'sampled':>7} | {'CPU s: 1w':>9} {'2w':>5} {'bare':>5} {'1w/bare':>7} {'2w bound':>8} | "
     f"{'PSS MiB: 1w':>11} {'2w':>5} {'2w/1w':>5} | {'RSS MiB: 1w':>11} {'2w':>5} | "
     f"{'MiB/1k fr':>9} {'load':>5}"
 )
 
 
 def row_text(source: str, one: dict, two: dict, bare: dict, mib_per_1k: float) -> str:
-    """One table row. `2w bound` = 2 x CPU(1w) / CPU(2w): the most two workers could gain on two
-    otherwise idle cores, given the CPU time the two-worker run spent in all."""
+    """One table row. `sampled` = 2w/1w of the memory runs, whose process trees were sampled as they ran;
+    `2w bound` = 2 x CPU(1w) / CPU(2w): the most two workers could gain on two otherwise idle cores,
+    given the CPU time the two-worker run spent in all."""
     r1, r2, rb = (run["frames"] / run["seconds"] for run in (one, two, bare))
     pss1, pss2 = one["peak_pss_mib"], two["peak_pss_mib"]
     load = max(run["load"] for run in (one, two, bare))
+    sampled = one["sampled_seconds"] / two["sampled_seconds"]
     return (
         f"{source:<11} {int(one['frames']):>6} | {r1:>7.1f}/s {r2:>7.1f}/s {rb:>7.1f}/s | {r1 / rb:>7.2f} "
-        f"{r2 / r1:>5.2f} | {one['cpu']:>9.2f} {two['cpu']:>5.2f} {bare['cpu']:>5.2f} "
+        f"{r2 / r1:>5.2f} {sampled:>7.2f} | {one['cpu']:>9.2f} {two['cpu']:>5.2f} {bare['cpu']:>5.2f} "
         f"{bare['cpu'] / one['cpu']:>7.2f} {2 * one['cpu'] / two['cpu']:>8.2f} | "
         f"{pss1:>11.0f} {pss2:>5.0f} {pss2 / pss1:>5.2f} | {one['peak_rss_mib']:>11.0f} "
         f"{two['peak_rss_mib']:>5.0f} | {mib_per_1k:>9.2f} {load:>5.2f}"
@@ -375,13 +399,13 @@ def main() -> None:
             src = tmp / f"raw-{source}"
             note = write_corpus(source, src, args.logs, args.seconds, image_size)
             # Untimed warm-up: the first read of a corpus pays for cold file caches, not conversion.
-            measure("convert", source, src, tmp / f"warm-{source}", 1, size)
+            measure("convert", source, src, tmp / f"warm-{source}", 1, size, False)
             runs = {
                 w: median_run(args.repeat, "convert", source, src, tmp / f"ds-{source}-{w}", w, size)
                 for w in (1, 2)
             }
             bare = median_run(args.repeat, "bare", source, src, tmp / f"bare-{source}", 1, size)
-            mib = disk_bytes(tmp / f"ds-{source}-1") / runs[1]["frames"] * 1000 / 2**20
+            mib = disk_bytes(tmp / f"ds-{source}-1-t0") / runs[1]["frames"] * 1000 / 2**20
             print(row_text(source, runs[1], runs[2], bare, mib) + f"  {note}", flush=True)
             if args.profile:
                 profiles[source] = profile(source, src, tmp / f"prof-{source}", size)
@@ -389,7 +413,7 @@ def main() -> None:
     print(f"load average at end {' '.join(f'{x:.2f}' for x in os.getloadavg())}")
     if profiles:
         print("\nper-phase profile, one worker in process (CPU seconds; `index` = source init + list_logs;")
-        print("worker start = wall seconds until a spawned worker has run a task):")
+        print("worker start = wall seconds until a conversion worker has run a task):")
         for source, phases in profiles.items():
             frames = phases.pop("frames")
             print(f"{source:<11} {frames:>4} frames  " + "  ".join(f"{k} {v:.2f}" for k, v in phases.items()))

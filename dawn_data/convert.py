@@ -4,8 +4,8 @@ Per log: read the source's LogRecord, pick the 2 Hz frames, resize each image to
 size while encoding the video, and write the frames / log / map parts. Only one log's records
 (with lazily loaded pixels) are held at a time per process.
 
-With N workers, N processes convert: this one and a pool of N - 1 spawned workers, each taking
-whole logs. A source whose index is large and whose per-log reading is cheap (nuScenes: the
+With N workers, N processes convert: this one and a pool of N - 1 workers (forked on Linux), each
+taking whole logs. A source whose index is large and whose per-log reading is cheap (nuScenes: the
 devkit's tables) sets `read_in_parent`: only this process loads the index and reads the logs'
 records, and the workers receive the records (pixels still lazy) and decode, encode and write;
 at most QUEUED_PER_WORKER records per worker wait, so memory is one index plus a few logs,
@@ -18,6 +18,7 @@ from __future__ import annotations
 import json
 import multiprocessing as mp
 import re
+import sys
 from collections.abc import Callable
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
 from dataclasses import dataclass, field
@@ -29,6 +30,7 @@ import pyarrow as pa
 
 from dawn_data import __version__
 from dawn_data.errors import DawnDataError, SkipLog
+from dawn_data.forking import fork_guard, park_inherited_video_state
 from dawn_data.geometry import wrap_angle
 from dawn_data.image import cover_frame, resized_intrinsics
 from dawn_data.records import FrameRecord, LogRecord
@@ -271,19 +273,37 @@ QUEUED_PER_WORKER = 2  # tasks submitted ahead per pool worker, so that none wai
 
 
 def _pool_context():
-    """Spawned workers. Not fork: a parent that has decoded video (PyAV keeps codec threads) can
-    leave forked workers hanging. Not a fork server either: its first worker blocks this process
-    until the server has imported everything (~0.5 s), while a spawned one starts beside it as it
-    converts a log of its own; and at two workers the server's own process costs more memory than
-    sharing its imports saves (330 vs 341 MiB peak PSS converting 6 synthetic nuScenes logs)."""
-    return mp.get_context("spawn")
+    """Forked workers on Linux, spawned elsewhere.
+
+    A forked worker starts in milliseconds, with this process's imports and loaded index shared
+    copy-on-write, where a spawned one spends about 0.3 s importing before its first log: on six
+    logs of 40 frames that start was most of the gap to two workers' 2x. The workers fork when the
+    pool is made, before this conversion decodes or encodes anything, under
+    `dawn_data.forking.fork_guard`, and each first sets aside the video scaler it inherited, so that
+    no decoder state of an earlier video job in this process reaches them. Not macOS, whose system
+    frameworks are not fork-safe (Python spawns there by default), and not a fork server: its first
+    worker blocks this process until the server has imported everything (~0.5 s).
+    """
+    return mp.get_context("fork" if sys.platform.startswith("linux") else "spawn")
 
 
 def _worker_init() -> None:
     # Parallelism comes from the processes: library thread pools would only oversubscribe the cores.
     import cv2
 
+    park_inherited_video_state()
     cv2.setNumThreads(1)
+
+
+def _start_pool(workers: int) -> ProcessPoolExecutor:
+    """A pool of `workers` processes; where they fork, they fork now, before this conversion has
+    decoded anything in this process."""
+    context = _pool_context()
+    pool = ProcessPoolExecutor(max_workers=workers, mp_context=context, initializer=_worker_init)
+    if context.get_start_method() == "fork":
+        with fork_guard():
+            pool.submit(int)  # a fork context starts every worker at the first task
+    return pool
 
 
 def _run_parallel(
@@ -305,7 +325,7 @@ def _run_parallel(
     limit = QUEUED_PER_WORKER * (workers - 1)
     threads = cv2.getNumThreads()
     cv2.setNumThreads(1)  # as in the workers; restored below
-    pool = ProcessPoolExecutor(max_workers=workers - 1, mp_context=_pool_context(), initializer=_worker_init)
+    pool = _start_pool(workers - 1)
     pending: set[Future] = set()
     try:
         for k, log in enumerate(todo):

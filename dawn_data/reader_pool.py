@@ -4,15 +4,14 @@ Every reader of clips (`WindowDataset`, training, the latent cache, evaluation, 
 keeps its open `VideoReader`s in a `ReaderPool`, one per log at most, the least recently used closed past
 `max_open`, and reads a clip's consecutive frames in one seek + forward decode (`read_frames`).
 
-Decoder state must never cross a fork: PyAV's decoders and scalers run threads that a forked child does
-not have. `ProcessReaders` opens its pool lazily in the process that reads (the DataLoader worker, never
-the parent) and pickles without it; `fork_safe_iter` and `fork_safe_worker_init` take care of what the
-parent may still hold when its workers fork. Nothing here imports torch.
+Decoder state must never cross a fork (`dawn_data.forking`). `ProcessReaders` opens its pool lazily in
+the process that reads (the DataLoader worker, never the parent) and pickles without it;
+`fork_safe_iter` and `fork_safe_worker_init` take care of what the parent may still hold when its
+workers fork. Nothing here imports torch.
 """
 
 from __future__ import annotations
 
-import gc
 import os
 from collections import OrderedDict
 from collections.abc import Iterator
@@ -21,10 +20,8 @@ from typing import Any
 
 import numpy as np
 
+from dawn_data.forking import fork_guard, park, park_inherited_video_state
 from dawn_data.video import VideoReader
-
-# decoder state a forked process inherited and must keep alive without touching (see below)
-_INHERITED: list[object] = []
 
 
 class ReaderPool:
@@ -72,7 +69,7 @@ class ProcessReaders:
         if self._pool is not None and self._pool_pid != os.getpid():
             # inherited through fork: its decoders' threads stayed in the parent, so the readers can be
             # neither used nor closed here; they are parked and this process opens its own
-            _INHERITED.append(self._pool)
+            park(self._pool)
             self._pool = None
         if self._pool is None:
             self._pool = ReaderPool(self.max_open)
@@ -90,38 +87,15 @@ class ProcessReaders:
 
 
 def fork_safe_iter(loader: Any) -> Iterator:
-    """``iter(loader)`` (a torch DataLoader), forking its workers with no decoder a worker could free.
-
-    PyAV containers sit in reference cycles, so a closed or dropped reader is freed by the parent's
-    cycle collector at some later point. Forked before that, a worker inherits it as garbage, collects it
-    itself and waits forever on the decoder threads it never had. So the parent collects first, and the
-    objects that remain are frozen (out of reach of the collector) while the workers fork; the parent
-    thaws them right after.
-    """
+    """``iter(loader)`` (a torch DataLoader), its workers forked under `dawn_data.forking.fork_guard`:
+    none inherits a collectable decoder it could free."""
     if not loader.num_workers:
         return iter(loader)
-    gc.collect()
-    gc.freeze()
-    try:
+    with fork_guard():
         return iter(loader)
-    finally:
-        gc.unfreeze()
 
 
 def fork_safe_worker_init(worker_id: int) -> None:
-    """DataLoader ``worker_init_fn``: drop the video scaler a forked worker inherits from its parent.
-
-    PyAV keeps one swscale context per thread. When the parent has converted frames before it forks
-    its workers (a cache built in the same process, a test that read a video), each worker inherits that
-    context, whose slice threads do not exist in the child: using it, or freeing it, waits for them
-    forever. The inherited one is parked (never used, never freed) so the worker builds its own.
-    """
-    try:
-        from av.video import frame as av_frame
-    except ImportError:  # pragma: no cover - PyAV is a dependency
-        return
-    local = getattr(av_frame, "_thread_local", None)
-    inherited = getattr(local, "reformatter", None)
-    if inherited is not None:
-        _INHERITED.append(inherited)
-        local.reformatter = None
+    """DataLoader ``worker_init_fn``: set aside the video scaler a forked worker inherits from its parent
+    (a cache built in the same process, a test that read a video; `dawn_data.forking`)."""
+    park_inherited_video_state()
