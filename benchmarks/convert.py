@@ -8,16 +8,17 @@ maps. `1w/bare` is conversion with one worker over that loop; `2w/1w` the two-wo
 
 Every run is a fresh Python process (libraries imported before the clock starts, the source's
 index and caches not loaded), so each pays what a `dawn-data convert` run pays, worker start-up
-included. Each configuration runs twice. The timed run is left alone: its `CPU s` is what the
-process and its workers (reaped when the pool shuts down) report of themselves. The memory run
-has its process tree (converting process, workers) sampled every 50 ms from /proc: `PSS` is the
-peak total proportional set size (a shared page split between the processes that map it: the
-memory the tree occupies); `RSS` the peak plain sum of resident sizes, which counts every shared
-library once per process. The sampling is kept out of the timed runs because it is not free:
-reading each process's /proc/PID/smaps_rollup every 50 ms costs about a tenth of a core per
-sampled process, taken from a two-worker run's two busy cores but from the idle second core of a
-one-worker run, so that timing it understated two workers' speedup. Wall-clock rates depend on
-what else the machine runs: the load average at the runs' start is printed beside them, and CPU
+included. Each configuration has a timed run and a memory run (per `--repeat`), and the
+configurations take turns. The timed run is left alone: its `CPU s` is what the process and its
+workers (reaped when the pool shuts down) report of themselves. The memory run has its process
+tree (converting process, workers) sampled every 50 ms from /proc: `PSS` is the peak total
+proportional set size (a shared page split between the processes that map it: the memory the
+tree occupies); `RSS` the peak plain sum of resident sizes, which counts every shared library
+once per process. The sampling is kept out of the timed runs because it is not free: reading each
+process's /proc/PID/smaps_rollup every 50 ms costs about a tenth of a core per sampled process,
+taken from a two-worker run's two busy cores but from the idle second core of a one-worker run,
+so that timing it understated two workers' speedup. Wall-clock rates depend on what else the
+machine runs: the load average at the runs' start is printed beside them, and CPU
 seconds are the figures to compare on a busy machine.
 
     python benchmarks/convert.py [--sources nuscenes navsim] [--logs 8] [--seconds 20]
@@ -233,17 +234,28 @@ def measure(
     return result
 
 
-def median_run(repeat: int, kind: str, source: str, src: Path, out: Path, workers: int, size) -> dict:
-    """`repeat` timed runs and `repeat` memory runs (a fresh output folder each): time and CPU figures
-    are the timed runs' medians, memory figures the memory runs'."""
-    timed, sampled = [], []
+CONFIGURATIONS = {"1w": ("convert", 1), "2w": ("convert", 2), "bare": ("bare", 1)}
+
+
+def median_runs(repeat: int, source: str, src: Path, out: Path, size) -> dict[str, dict]:
+    """Every configuration (one worker, two, the bare loop) `repeat` times timed and `repeat` times with
+    its memory sampled, a fresh output folder each. The configurations take turns (1w, 2w, bare, 1w,
+    ...), so that a machine that slows down or speeds up over the minutes weighs on each alike. Time and
+    CPU figures are the timed runs' medians, memory figures the memory runs'."""
+    timed: dict[str, list[dict]] = {name: [] for name in CONFIGURATIONS}
+    sampled: dict[str, list[dict]] = {name: [] for name in CONFIGURATIONS}
     for k in range(max(1, repeat)):
-        timed.append(measure(kind, source, src, out.with_name(f"{out.name}-t{k}"), workers, size, False))
-        sampled.append(measure(kind, source, src, out.with_name(f"{out.name}-m{k}"), workers, size, True))
-    result = {key: statistics.median(r[key] for r in timed) for key in timed[0]}
-    for key in ("peak_rss_mib", "peak_pss_mib", "processes"):
-        result[key] = statistics.median(r[key] for r in sampled)
-    result["sampled_seconds"] = statistics.median(r["seconds"] for r in sampled)
+        for runs, sample in ((timed, False), (sampled, True)):
+            for name, (kind, workers) in CONFIGURATIONS.items():
+                target = out / f"{name}-{'m' if sample else 't'}{k}"
+                runs[name].append(measure(kind, source, src, target, workers, size, sample))
+    result = {}
+    for name in CONFIGURATIONS:
+        row = {key: statistics.median(r[key] for r in timed[name]) for key in timed[name][0]}
+        for key in ("peak_rss_mib", "peak_pss_mib", "processes"):
+            row[key] = statistics.median(r[key] for r in sampled[name])
+        row["sampled_seconds"] = statistics.median(r["seconds"] for r in sampled[name])
+        result[name] = row
     return result
 
 
@@ -400,13 +412,9 @@ def main() -> None:
             note = write_corpus(source, src, args.logs, args.seconds, image_size)
             # Untimed warm-up: the first read of a corpus pays for cold file caches, not conversion.
             measure("convert", source, src, tmp / f"warm-{source}", 1, size, False)
-            runs = {
-                w: median_run(args.repeat, "convert", source, src, tmp / f"ds-{source}-{w}", w, size)
-                for w in (1, 2)
-            }
-            bare = median_run(args.repeat, "bare", source, src, tmp / f"bare-{source}", 1, size)
-            mib = disk_bytes(tmp / f"ds-{source}-1-t0") / runs[1]["frames"] * 1000 / 2**20
-            print(row_text(source, runs[1], runs[2], bare, mib) + f"  {note}", flush=True)
+            runs = median_runs(args.repeat, source, src, tmp / f"ds-{source}", size)
+            mib = disk_bytes(tmp / f"ds-{source}" / "1w-t0") / runs["1w"]["frames"] * 1000 / 2**20
+            print(row_text(source, runs["1w"], runs["2w"], runs["bare"], mib) + f"  {note}", flush=True)
             if args.profile:
                 profiles[source] = profile(source, src, tmp / f"prof-{source}", size)
                 profiles[source]["worker start"] = worker_start_seconds()

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import base64
 import binascii
+import functools
 import importlib
 import json
 import math
@@ -25,6 +26,7 @@ import numpy as np
 from mcap.records import Channel, Schema
 
 from dawn_data.errors import DawnDataError
+from dawn_data.sources.mcap import cdr_poses
 
 # schema name ("pkg/msg/Type" and "pkg/Type" alike) -> what the message holds
 SCHEMA_KINDS: dict[str, str] = {
@@ -372,17 +374,41 @@ class ChannelDecoder:
             except Exception as e:  # noqa: BLE001 - any failure to parse the definition is the file's fault
                 problem = f"message definition does not parse ({type(e).__name__}: {e})"
                 raise DawnDataError(path, f"topic {channel.topic}: {problem}") from None
+        # ROS 2 poses are read straight from their bytes, once the channel's first message read so
+        # gives what the generic decoder gives (dawn_data.sources.mcap.cdr_poses)
+        self._direct: Callable[[bytes], Any] | None = None
+        self._direct_checked = False
+        if encoding == "cdr" and self.kind in cdr_poses.KINDS:
+            self._direct = functools.partial(cdr_poses.read_message, self.kind)
+
+    def _generic(self, data: bytes) -> Any:
+        try:
+            return self._binary(data)
+        except Exception as e:  # noqa: BLE001 - the binary decoders raise many types on bad bytes
+            raise _Bad(
+                f"{self.encoding} payload does not decode as {self.schema_name} ({type(e).__name__}: {e})"
+            ) from None
+
+    def _first_direct(self, direct: Any, data: bytes) -> Any:
+        """The channel's first directly read message, checked against the generic decoder's."""
+        self._direct_checked = True
+        generic = self._generic(data)
+        try:
+            same = _parse(self.kind, self._layout, direct) == _parse(self.kind, self._layout, generic)
+        except _Bad:
+            same = False
+        if not same:
+            self._direct = None
+        return generic
 
     def __call__(self, data: bytes, log_time: int = 0):
         try:
             if self._binary is not None:
-                try:
-                    obj = self._binary(data)
-                except Exception as e:  # noqa: BLE001 - the binary decoders raise many types on bad bytes
-                    raise _Bad(
-                        f"{self.encoding} payload does not decode as {self.schema_name} "
-                        f"({type(e).__name__}: {e})"
-                    ) from None
+                obj = self._direct(data) if self._direct is not None else None
+                if obj is not None and not self._direct_checked:
+                    obj = self._first_direct(obj, data)
+                if obj is None:
+                    obj = self._generic(data)
             else:
                 try:
                     obj = json.loads(data)

@@ -219,7 +219,8 @@ def scan_recording(path: Path, opts: McapOptions) -> Recording:
                     use_log = opts.timestamp == "log" or poses[-1].stamp_ns <= 0
                     pose_stamps.append(message.log_time if use_log else poses[-1].stamp_ns)
             elif channel.id in calibration_ids:
-                calibrations.setdefault(channel.id, decode(message.data, message.log_time))
+                if channel.id not in calibrations:  # the first is the one used; a camera sends it often
+                    calibrations[channel.id] = decode(message.data, message.log_time)
             else:
                 msg = decode(message.data, message.log_time)
                 for t in msg if isinstance(msg, list) else [msg]:
