@@ -2,7 +2,8 @@
 
 Message encodings read, each through its official decoder package: Foxglove messages as JSON with
 jsonschema schemas, or as protobuf with FileDescriptorSet schemas (mcap-protobuf-support, as the
-Foxglove SDK writes them); ROS 2 as CDR with ros2msg definitions (mcap-ros2-support); ROS 1 with
+Foxglove SDK writes them); ROS 2 as CDR with ros2msg definitions (mcap-ros2-support; the three
+pose types' fixed layouts are unpacked directly, `cdr_poses`); ROS 1 with
 ros1msg definitions (mcap-ros1-support, as `mcap convert` leaves a rosbag). ROS type names are
 matched with and without `/msg/`. Topics:
 
@@ -38,9 +39,10 @@ the ego-frame components of the global acceleration. Images without a recent pos
 dropped; the count is in the log's description. Agents, driving command and caption: None.
 
 Package layout: `options` (the reader's options), `messages` (decoding each message encoding
-into normalised records), `video` (H.264 keyframes and decoding), `recording` (the first pass over
-a file, topics, transforms, the lazy image stream), `ego` (the ego state at each image) and
-`source` (the Source itself).
+into normalised records), `cdr_poses` (ROS 2 pose messages read straight from their bytes, checked
+against the official decoder on each channel's first message), `video` (H.264 keyframes and
+decoding), `recording` (the first pass over a file, topics, transforms, the lazy image stream),
+`ego` (the ego state at each image) and `source` (the Source itself).
 
 Memory: the first pass decodes every camera and pose message but keeps only stamps and poses
 (plus the first image, or first keyframe, for its size). Pixels are read again lazily: the frames share one
