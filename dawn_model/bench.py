@@ -5,6 +5,12 @@ around every run. Inputs are random tensors of the configured shapes: latency do
 values. Components are timed on the same inputs the interaction loop would give them. The plan is timed
 end to end with the configured K rounds and with K = 0 (the proposal alone), alternating run by run so
 that a busy moment of the machine hits both, and ``interaction_ratio`` gives what the rounds cost.
+
+Each plan row also carries its arithmetic: the floating-point operations of its matrix products,
+convolutions and attention (``plan_mflops``, counted by ``torch.utils.flop_counter``). The quotient of
+the two plans' counts is the floor of ``interaction_ratio`` on a machine that ran every operation at the
+same rate per FLOP; where the measured ratio is above it, the rounds' small operations run slower per
+FLOP than the proposal's (``format_table`` prints both rates).
 """
 
 from __future__ import annotations
@@ -17,6 +23,7 @@ from contextlib import nullcontext
 from dataclasses import dataclass
 
 import torch
+from torch.utils.flop_counter import FlopCounterMode, sdpa_flop_count
 
 from dawn_model.dawn import DAWN, ActionState
 from dawn_model.modules.denoiser import PROPOSAL, Conditions
@@ -29,6 +36,7 @@ class Timing:
     min_ms: float
     runs: int
     rounds: int | None = None  # K of an end-to-end plan row; None for every other row
+    mflops: float | None = None  # arithmetic of one call (plan rows), see ``plan_mflops``
 
 
 def cpu_model() -> str:
@@ -75,6 +83,29 @@ def measure(fn: Callable[[], object], device: torch.device, repeats: int, warmup
 
 def _timing(name: str, times: list[float], rounds: int | None = None) -> Timing:
     return Timing(name, statistics.median(times), min(times), len(times), rounds)
+
+
+@torch.no_grad()
+def _cpu_attention_flops(query, key, value, *args, out_shape=None, **kwargs) -> int:
+    # the counter knows the CUDA attention kernels; on the CPU the fused kernel is this one
+    return sdpa_flop_count(query, key, value)
+
+
+_CPU_ATTENTION = {torch.ops.aten._scaled_dot_product_flash_attention_for_cpu: _cpu_attention_flops}
+
+
+def plan_mflops(model: DAWN, plan: Callable[[], object]) -> float:
+    """Millions of floating-point operations of one ``plan()`` call: matrix products, convolutions and
+    attention, the arithmetic that grows with the model (elementwise work is not counted)."""
+    grads = [p.requires_grad for p in model.parameters()]
+    model.requires_grad_(False)  # the counter's module tracker needs tensors without autograd history
+    try:
+        with torch.no_grad(), FlopCounterMode(display=False, custom_mapping=_CPU_ATTENTION) as counter:
+            plan()
+    finally:
+        for p, g in zip(model.parameters(), grads, strict=True):
+            p.requires_grad_(g)
+    return counter.get_total_flops() / 1e6
 
 
 @torch.no_grad()
@@ -148,14 +179,14 @@ def run_bench(
                 if i >= warmup:
                     per_round[k].append((time.perf_counter() - start) * 1e3)
         rows += [_timing(f"interactive round {k + 1}", t) for k, t in enumerate(per_round)]
-        rows += time_plans(
-            lambda k: model.plan(video, ego, command, rounds=k, generator=gen),
-            icfg.rounds,
-            icfg.horizon_s,
-            device,
-            repeats,
-            warmup,
-        )
+
+        def plan(k: int) -> object:
+            return model.plan(video, ego, command, rounds=k, generator=gen)
+
+        plans = time_plans(plan, icfg.rounds, icfg.horizon_s, device, repeats, warmup)
+        for row in plans:
+            row.mflops = plan_mflops(model, lambda k=row.rounds: plan(k))
+        rows += plans
     return rows
 
 
@@ -189,6 +220,19 @@ def interaction_ratio(rows: list[Timing]) -> tuple[int, float] | None:
     return full[0], plans[full[0]].median_ms / plans[0].median_ms
 
 
+def arithmetic_ratio(rows: list[Timing]) -> tuple[float, float, float] | None:
+    """(MFLOP at K rounds / at K = 0, GFLOP/s of the K = 0 plan, GFLOP/s of the rounds alone): what the
+    ratio would be if every operation ran at one rate per FLOP, and the rates measured."""
+    plans = {r.rounds: r for r in rows if r.rounds is not None and r.mflops is not None}
+    full = [k for k in plans if k > 0]
+    if not full or 0 not in plans:
+        return None
+    k, p0 = plans[full[0]], plans[0]
+    rounds_ms = k.median_ms - p0.median_ms
+    rounds_rate = (k.mflops - p0.mflops) / rounds_ms if rounds_ms > 0 else float("nan")
+    return k.mflops / p0.mflops, p0.mflops / p0.median_ms, rounds_rate
+
+
 def format_table(rows: list[Timing], info: dict[str, str], header: dict[str, str]) -> str:
     """Markdown: a line about the machine and the run, then one row per measurement."""
     machine = ", ".join(f"{k} {v}" for k, v in info.items())
@@ -204,4 +248,13 @@ def format_table(rows: list[Timing], info: dict[str, str], header: dict[str, str
     ratio = interaction_ratio(rows)
     if ratio is not None:
         lines += ["", f"interaction cost: plan at K = {ratio[0]} / plan at K = 0 = {ratio[1]:.2f}x (medians)"]
+    arithmetic = arithmetic_ratio(rows)
+    if ratio is not None and arithmetic is not None:
+        flops = {r.rounds: r.mflops for r in rows if r.rounds is not None}
+        lines.append(
+            f"arithmetic: plan at K = {ratio[0]} / plan at K = 0 = {arithmetic[0]:.2f}x "
+            f"({flops[ratio[0]]:.1f} / {flops[0]:.1f} MFLOP of matrix products, convolutions and attention): "
+            f"the ratio where every operation ran at one rate per FLOP; measured "
+            f"{arithmetic[1]:.1f} GFLOP/s in the proposal, {arithmetic[2]:.1f} GFLOP/s in the rounds"
+        )
     return "\n".join(lines)

@@ -147,6 +147,12 @@ def test_bench_prints_every_component_and_round(tmp_path: Path) -> None:
     assert ratio is not None, out
     expected = medians["plan end to end (K=3, T_w=1.5 s)"] / medians["plan end to end (K=0: the proposal)"]
     assert float(ratio.group(1)) == pytest.approx(expected, rel=0.02, abs=0.01)
+    arithmetic = re.search(
+        r"arithmetic: plan at K = 3 / plan at K = 0 = ([0-9.]+)x \(([0-9.]+) / ([0-9.]+) MFLOP", out
+    )
+    assert arithmetic is not None, out
+    flop_ratio, k3, k0 = (float(g) for g in arithmetic.groups())
+    assert k3 > k0 > 0 and flop_ratio == pytest.approx(k3 / k0, abs=0.01)
     assert re.search(r"weights .*w\.safetensors", out)
 
 
