@@ -28,7 +28,8 @@ seconds are the figures to compare on a busy machine.
 NAVSIM's is fixed at 960x540), e.g. nuScenes' real 1600x900, where the reduced decode applies
 (the default sizes are half or a quarter of the real cameras': no libjpeg scale covers 512x288).
 `--profile` adds a per-phase breakdown of one in-process, one-worker conversion per source;
-`--repeat N` runs every configuration N times and prints medians (for a busy machine).
+`--repeat N` runs every configuration N times and prints medians (for a busy machine), and beside
+them the medians of each turn's own ratios (`paired`), which a drift between turns does not tip.
 """
 
 from __future__ import annotations
@@ -237,11 +238,17 @@ def measure(
 CONFIGURATIONS = {"1w": ("convert", 1), "2w": ("convert", 2), "bare": ("bare", 1)}
 
 
-def median_runs(repeat: int, source: str, src: Path, out: Path, size) -> dict[str, dict]:
+def median_runs(
+    repeat: int, source: str, src: Path, out: Path, size
+) -> tuple[dict[str, dict], dict[str, float]]:
     """Every configuration (one worker, two, the bare loop) `repeat` times timed and `repeat` times with
     its memory sampled, a fresh output folder each. The configurations take turns (1w, 2w, bare, 1w,
     ...), so that a machine that slows down or speeds up over the minutes weighs on each alike. Time and
-    CPU figures are the timed runs' medians, memory figures the memory runs'."""
+    CPU figures are the timed runs' medians, memory figures the memory runs'.
+
+    Also returns the paired ratios: 1w/bare and 2w/1w of each turn's timed runs (seconds apart), their
+    median over the turns. A drift of the machine between turns cancels in a pair, where it can tip a
+    ratio of two medians taken from different turns."""
     timed: dict[str, list[dict]] = {name: [] for name in CONFIGURATIONS}
     sampled: dict[str, list[dict]] = {name: [] for name in CONFIGURATIONS}
     for k in range(max(1, repeat)):
@@ -256,7 +263,12 @@ def median_runs(repeat: int, source: str, src: Path, out: Path, size) -> dict[st
             row[key] = statistics.median(r[key] for r in sampled[name])
         row["sampled_seconds"] = statistics.median(r["seconds"] for r in sampled[name])
         result[name] = row
-    return result
+    one, two, bare = ([r["frames"] / r["seconds"] for r in timed[name]] for name in ("1w", "2w", "bare"))
+    paired = {
+        "1w/bare": statistics.median(o / b for o, b in zip(one, bare, strict=True)),
+        "2w/1w": statistics.median(t / o for o, t in zip(one, two, strict=True)),
+    }
+    return result, paired
 
 
 # ---------------------------------------------------------------------------------------------
@@ -340,23 +352,28 @@ def worker_start_seconds() -> float:
 
 HEADER = (
     f"{'source':<11} {'frames':>6} | {'1 worker':>9} {'2 workers':>9} {'bare loop':>9} | {'1w/bare':>7} "
-    f"{'2w/1w':>5} {'sampled':>7} | {'CPU s: 1w':>9} {'2w':>5} {'bare':>5} {'1w/bare':>7} {'2w bound':>8} | "
+    f"{'2w/1w':>5} {'sampled':>7} | {'paired: 1w/bare':>15} {'2w/1w':>5} | "
+    f"{'CPU s: 1w':>9} {'2w':>5} {'bare':>5} {'1w/bare':>7} {'2w bound':>8} | "
     f"{'PSS MiB: 1w':>11} {'2w':>5} {'2w/1w':>5} | {'RSS MiB: 1w':>11} {'2w':>5} | "
     f"{'MiB/1k fr':>9} {'load':>5}"
 )
 
 
-def row_text(source: str, one: dict, two: dict, bare: dict, mib_per_1k: float) -> str:
+def row_text(
+    source: str, one: dict, two: dict, bare: dict, paired: dict[str, float], mib_per_1k: float
+) -> str:
     """One table row. `sampled` = 2w/1w of the memory runs, whose process trees were sampled as they ran;
-    `2w bound` = 2 x CPU(1w) / CPU(2w): the most two workers could gain on two otherwise idle cores,
-    given the CPU time the two-worker run spent in all."""
+    `paired` = the medians of each turn's own ratios (see `median_runs`); `2w bound` = 2 x CPU(1w) /
+    CPU(2w): the most two workers could gain on two otherwise idle cores, given the CPU time the
+    two-worker run spent in all."""
     r1, r2, rb = (run["frames"] / run["seconds"] for run in (one, two, bare))
     pss1, pss2 = one["peak_pss_mib"], two["peak_pss_mib"]
     load = max(run["load"] for run in (one, two, bare))
     sampled = one["sampled_seconds"] / two["sampled_seconds"]
     return (
         f"{source:<11} {int(one['frames']):>6} | {r1:>7.1f}/s {r2:>7.1f}/s {rb:>7.1f}/s | {r1 / rb:>7.2f} "
-        f"{r2 / r1:>5.2f} {sampled:>7.2f} | {one['cpu']:>9.2f} {two['cpu']:>5.2f} {bare['cpu']:>5.2f} "
+        f"{r2 / r1:>5.2f} {sampled:>7.2f} | {paired['1w/bare']:>15.2f} {paired['2w/1w']:>5.2f} | "
+        f"{one['cpu']:>9.2f} {two['cpu']:>5.2f} {bare['cpu']:>5.2f} "
         f"{bare['cpu'] / one['cpu']:>7.2f} {2 * one['cpu'] / two['cpu']:>8.2f} | "
         f"{pss1:>11.0f} {pss2:>5.0f} {pss2 / pss1:>5.2f} | {one['peak_rss_mib']:>11.0f} "
         f"{two['peak_rss_mib']:>5.0f} | {mib_per_1k:>9.2f} {load:>5.2f}"
@@ -412,9 +429,11 @@ def main() -> None:
             note = write_corpus(source, src, args.logs, args.seconds, image_size)
             # Untimed warm-up: the first read of a corpus pays for cold file caches, not conversion.
             measure("convert", source, src, tmp / f"warm-{source}", 1, size, False)
-            runs = median_runs(args.repeat, source, src, tmp / f"ds-{source}", size)
+            runs, paired = median_runs(args.repeat, source, src, tmp / f"ds-{source}", size)
             mib = disk_bytes(tmp / f"ds-{source}" / "1w-t0") / runs["1w"]["frames"] * 1000 / 2**20
-            print(row_text(source, runs["1w"], runs["2w"], runs["bare"], mib) + f"  {note}", flush=True)
+            print(
+                row_text(source, runs["1w"], runs["2w"], runs["bare"], paired, mib) + f"  {note}", flush=True
+            )
             if args.profile:
                 profiles[source] = profile(source, src, tmp / f"prof-{source}", size)
                 profiles[source]["worker start"] = worker_start_seconds()
