@@ -124,10 +124,12 @@ def _lidar2ego(frame: dict, pkl: Path) -> np.ndarray:
 
 
 def safe_blob_path(data_path: object, blobs: Path, pkl: Path) -> Path:
-    """`blobs / data_path`, refusing paths that are absolute or climb out of `blobs`."""
+    """`blobs / data_path`, refusing paths that are absolute, climb out of `blobs` or name no file."""
     if not isinstance(data_path, str) or not data_path:
         raise DawnDataError(pkl, f"data_path {data_path!r} is not a relative path string")
     parts = PurePosixPath(data_path.replace("\\", "/"))
+    if not parts.parts:  # "." or "./": the folder itself
+        raise DawnDataError(pkl, f"data_path {data_path!r} names no file under sensor_blobs/{blobs.name}/")
     if parts.is_absolute() or ".." in parts.parts or "\x00" in data_path or ":" in parts.parts[0]:
         raise DawnDataError(pkl, f"data_path {data_path!r} escapes sensor_blobs/{blobs.name}/")
     return blobs.joinpath(*parts.parts)

@@ -438,8 +438,11 @@ def test_pickle_importing_os_system_is_refused(tmp_path):
         loads_pickle(b"cos\nsystem\n(S'echo pwned'\ntR.", "evil.pkl")
 
 
-@pytest.mark.parametrize("data_path", ["../../../etc/passwd.jpg", "/etc/passwd", "LOG/CAM_F0/../../../x.jpg"])
-def test_data_path_escaping_sensor_blobs_is_refused(corpus, tmp_path, data_path):
+@pytest.mark.parametrize(
+    "data_path",
+    ["../../../etc/passwd.jpg", "/etc/passwd", "LOG/CAM_F0/../../../x.jpg", ".", "./", "C:/x.jpg"],
+)
+def test_data_path_that_escapes_sensor_blobs_or_names_no_file_is_refused(corpus, tmp_path, data_path):
     frames = load_pickle(_pickles(corpus)[0])[:2]
     frames[1]["cams"]["CAM_F0"]["data_path"] = data_path
     root = _single_log_root(tmp_path, frames)
