@@ -74,7 +74,9 @@ def bench(
     batch: int = typer.Option(1, "--batch", min=1, help="Samples per call."),
     threads: Optional[int] = typer.Option(None, "--threads", min=1, help="CPU threads for torch."),
 ) -> None:
-    """Latency of each component and each interactive round, as a Markdown table."""
+    """Latency of each component and each interactive round, as a Markdown table; below it the plan's
+    K-round / K = 0 cost ratio, timed and in FLOPs (matrix products, convolutions, attention): the
+    floor the timed ratio reaches where every operation runs at one rate, as at a larger --batch."""
     import torch
 
     from dawn_model.bench import format_table, machine_info, run_bench
