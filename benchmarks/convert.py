@@ -240,15 +240,16 @@ CONFIGURATIONS = {"1w": ("convert", 1), "2w": ("convert", 2), "bare": ("bare", 1
 
 def median_runs(
     repeat: int, source: str, src: Path, out: Path, size
-) -> tuple[dict[str, dict], dict[str, float]]:
+) -> tuple[dict[str, dict], dict[str, float], dict[str, list[float]]]:
     """Every configuration (one worker, two, the bare loop) `repeat` times timed and `repeat` times with
     its memory sampled, a fresh output folder each. The configurations take turns (1w, 2w, bare, 1w,
     ...), so that a machine that slows down or speeds up over the minutes weighs on each alike. Time and
     CPU figures are the timed runs' medians, memory figures the memory runs'.
 
     Also returns the paired ratios: 1w/bare and 2w/1w of each turn's timed runs (seconds apart), their
-    median over the turns. A drift of the machine between turns cancels in a pair, where it can tip a
-    ratio of two medians taken from different turns."""
+    median over the turns, and each turn's own. A drift of the machine between turns
+    cancels in a pair, where it can tip a ratio of two medians taken from different turns; the spread
+    of the turns' ratios is how far one run of the benchmark can be trusted."""
     timed: dict[str, list[dict]] = {name: [] for name in CONFIGURATIONS}
     sampled: dict[str, list[dict]] = {name: [] for name in CONFIGURATIONS}
     for k in range(max(1, repeat)):
@@ -264,11 +265,11 @@ def median_runs(
         row["sampled_seconds"] = statistics.median(r["seconds"] for r in sampled[name])
         result[name] = row
     one, two, bare = ([r["frames"] / r["seconds"] for r in timed[name]] for name in ("1w", "2w", "bare"))
-    paired = {
-        "1w/bare": statistics.median(o / b for o, b in zip(one, bare, strict=True)),
-        "2w/1w": statistics.median(t / o for o, t in zip(one, two, strict=True)),
+    turns = {
+        "1w/bare": [o / b for o, b in zip(one, bare, strict=True)],
+        "2w/1w": [t / o for o, t in zip(one, two, strict=True)],
     }
-    return result, paired
+    return result, {key: statistics.median(v) for key, v in turns.items()}, turns
 
 
 # ---------------------------------------------------------------------------------------------
@@ -380,6 +381,14 @@ def row_text(
     )
 
 
+def turns_text(turns: dict[str, list[float]]) -> str:
+    """The paired ratios of every turn, in the order they ran, and their range."""
+    return "    per turn: " + "; ".join(
+        f"{key} {' '.join(f'{v:.2f}' for v in values)} (range {max(values) - min(values):.2f})"
+        for key, values in turns.items()
+    )
+
+
 def disk_bytes(path: Path) -> int:
     return sum(p.stat().st_size for p in path.rglob("*") if p.is_file())
 
@@ -429,11 +438,13 @@ def main() -> None:
             note = write_corpus(source, src, args.logs, args.seconds, image_size)
             # Untimed warm-up: the first read of a corpus pays for cold file caches, not conversion.
             measure("convert", source, src, tmp / f"warm-{source}", 1, size, False)
-            runs, paired = median_runs(args.repeat, source, src, tmp / f"ds-{source}", size)
+            runs, paired, turns = median_runs(args.repeat, source, src, tmp / f"ds-{source}", size)
             mib = disk_bytes(tmp / f"ds-{source}" / "1w-t0") / runs["1w"]["frames"] * 1000 / 2**20
             print(
                 row_text(source, runs["1w"], runs["2w"], runs["bare"], paired, mib) + f"  {note}", flush=True
             )
+            if args.repeat > 1:
+                print(turns_text(turns), flush=True)
             if args.profile:
                 profiles[source] = profile(source, src, tmp / f"prof-{source}", size)
                 profiles[source]["worker start"] = worker_start_seconds()

@@ -37,7 +37,7 @@ def _fake_measure(calls: list[tuple[str, bool]]):
 def test_paired_ratios_come_from_each_turn_and_medians_from_all(monkeypatch: pytest.MonkeyPatch) -> None:
     calls: list[tuple[str, bool]] = []
     monkeypatch.setattr(bench, "measure", _fake_measure(calls))
-    runs, paired = bench.median_runs(3, "navsim", Path("src"), Path("out"), (512, 256))
+    runs, paired, turns = bench.median_runs(3, "navsim", Path("src"), Path("out"), (512, 256))
 
     # the configurations take turns, timed then sampled, in every turn
     turn = [(n, False) for n in bench.CONFIGURATIONS] + [(n, True) for n in bench.CONFIGURATIONS]
@@ -46,6 +46,11 @@ def test_paired_ratios_come_from_each_turn_and_medians_from_all(monkeypatch: pyt
     assert paired["1w/bare"] == pytest.approx(0.8)
     # 2w/1w per turn: 10/6, 14/8, 12/7.5 -> median 1.667
     assert paired["2w/1w"] == pytest.approx(10.0 / 6.0)
+    assert turns["1w/bare"] == pytest.approx([0.8, 12.0 / 14.0, 0.75])
+    assert turns["2w/1w"] == pytest.approx([10.0 / 6.0, 1.75, 1.6])
+    assert bench.turns_text(turns) == (
+        "    per turn: 1w/bare 0.80 0.86 0.75 (range 0.11); 2w/1w 1.67 1.75 1.60 (range 0.15)"
+    )
     # every configuration's median is its turn-2 run, and turn 2's ratios (0.75, 1.60) are the
     # outlying ones: the ratios of the medians are not the paired ones
     assert runs["1w"]["seconds"] == 12.0 and runs["2w"]["seconds"] == 7.5 and runs["bare"]["seconds"] == 9.0
