@@ -85,7 +85,6 @@ def _timing(name: str, times: list[float], rounds: int | None = None) -> Timing:
     return Timing(name, statistics.median(times), min(times), len(times), rounds)
 
 
-@torch.no_grad()
 def _cpu_attention_flops(query, key, value, *args, out_shape=None, **kwargs) -> int:
     # the counter knows the CUDA attention kernels; on the CPU the fused kernel is this one
     return sdpa_flop_count(query, key, value)
@@ -211,23 +210,31 @@ def time_plans(
     return [_timing(names[k], times[k], rounds=k) for k in ks]
 
 
-def interaction_ratio(rows: list[Timing]) -> tuple[int, float] | None:
-    """(K, median plan latency at K rounds / at K = 0): what the interaction costs; None without both."""
+def _plan_rows(rows: list[Timing]) -> tuple[Timing, Timing] | None:
+    """The plan rows at K rounds and at K = 0; None without both."""
     plans = {r.rounds: r for r in rows if r.rounds is not None}
     full = [k for k in plans if k > 0]
     if not full or 0 not in plans:
         return None
-    return full[0], plans[full[0]].median_ms / plans[0].median_ms
+    return plans[full[0]], plans[0]
+
+
+def interaction_ratio(rows: list[Timing]) -> tuple[int, float] | None:
+    """(K, median plan latency at K rounds / at K = 0): what the interaction costs; None without both."""
+    pair = _plan_rows(rows)
+    if pair is None:
+        return None
+    k, p0 = pair
+    return k.rounds, k.median_ms / p0.median_ms
 
 
 def arithmetic_ratio(rows: list[Timing]) -> tuple[float, float, float] | None:
     """(MFLOP at K rounds / at K = 0, GFLOP/s of the K = 0 plan, GFLOP/s of the rounds alone): what the
     ratio would be if every operation ran at one rate per FLOP, and the rates measured."""
-    plans = {r.rounds: r for r in rows if r.rounds is not None and r.mflops is not None}
-    full = [k for k in plans if k > 0]
-    if not full or 0 not in plans:
+    pair = _plan_rows(rows)
+    if pair is None or pair[0].mflops is None or pair[1].mflops is None:
         return None
-    k, p0 = plans[full[0]], plans[0]
+    k, p0 = pair
     rounds_ms = k.median_ms - p0.median_ms
     rounds_rate = (k.mflops - p0.mflops) / rounds_ms if rounds_ms > 0 else float("nan")
     return k.mflops / p0.mflops, p0.mflops / p0.median_ms, rounds_rate
@@ -249,11 +256,11 @@ def format_table(rows: list[Timing], info: dict[str, str], header: dict[str, str
     if ratio is not None:
         lines += ["", f"interaction cost: plan at K = {ratio[0]} / plan at K = 0 = {ratio[1]:.2f}x (medians)"]
     arithmetic = arithmetic_ratio(rows)
-    if ratio is not None and arithmetic is not None:
-        flops = {r.rounds: r.mflops for r in rows if r.rounds is not None}
+    if arithmetic is not None:  # implies both plan rows, so `ratio` too
+        k, p0 = _plan_rows(rows)
         lines.append(
-            f"arithmetic: plan at K = {ratio[0]} / plan at K = 0 = {arithmetic[0]:.2f}x "
-            f"({flops[ratio[0]]:.1f} / {flops[0]:.1f} MFLOP of matrix products, convolutions and attention): "
+            f"arithmetic: plan at K = {k.rounds} / plan at K = 0 = {arithmetic[0]:.2f}x "
+            f"({k.mflops:.1f} / {p0.mflops:.1f} MFLOP of matrix products, convolutions and attention): "
             f"the ratio where every operation ran at one rate per FLOP; measured "
             f"{arithmetic[1]:.1f} GFLOP/s in the proposal, {arithmetic[2]:.1f} GFLOP/s in the rounds"
         )
