@@ -158,20 +158,13 @@ def _memory_kib(pid: int) -> tuple[int, int]:
     return rss, pss
 
 
-def _cpu_s(pid: int) -> float:
-    with open(f"/proc/{pid}/stat") as f:
-        fields = f.read().rsplit(")", 1)[1].split()
-    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")  # utime + stime
-
-
 class TreeSampler(threading.Thread):
-    """Peak total RSS / PSS of a process tree, and the CPU time of its descendants."""
+    """Peak total RSS / PSS of a process tree."""
 
     def __init__(self, root: int) -> None:
         super().__init__(daemon=True)
         self.root, self.stop = root, threading.Event()
         self.peak_rss = self.peak_pss = 0
-        self.cpu: dict[int, float] = {}
         self.processes = 1
 
     def sample(self) -> None:
@@ -181,8 +174,6 @@ class TreeSampler(threading.Thread):
         for pid in pids:
             try:
                 r, p = _memory_kib(pid)
-                if pid != self.root:
-                    self.cpu[pid] = _cpu_s(pid)
             except OSError:  # exited between listing and reading
                 continue
             rss, pss = rss + r, pss + p
