@@ -345,7 +345,7 @@ def worker_start_seconds() -> float:
 HEADER = (
     f"{'source':<11} {'frames':>6} | {'1 worker':>9} {'2 workers':>9} {'bare loop':>9} | {'1w/bare':>7} "
     f"{'2w/1w':>5} {'sampled':>7} | {'paired: 1w/bare':>15} {'2w/1w':>5} | "
-    f"{'CPU s: 1w':>9} {'2w':>5} {'bare':>5} {'1w/bare':>7} {'2w bound':>8} | "
+    f"{'CPU s: 1w':>9} {'2w':>5} {'bare':>5} {'1w/bare':>7} {'1w cores':>8} {'2w bound':>8} | "
     f"{'PSS MiB: 1w':>11} {'2w':>5} {'2w/1w':>5} | {'RSS MiB: 1w':>11} {'2w':>5} | "
     f"{'MiB/1k fr':>9} {'load':>5}"
 )
@@ -355,9 +355,10 @@ def row_text(
     source: str, one: dict, two: dict, bare: dict, paired: dict[str, float], mib_per_1k: float
 ) -> str:
     """One table row. `sampled` = 2w/1w of the memory runs, whose process trees were sampled as they ran;
-    `paired` = the medians of each turn's own ratios (see `median_runs`); `2w bound` = 2 x CPU(1w) /
-    CPU(2w): the most two workers could gain on two otherwise idle cores, given the CPU time the
-    two-worker run spent in all."""
+    `paired` = the medians of each turn's own ratios (see `median_runs`); `1w cores` = CPU(1w) /
+    wall(1w), the cores one worker already keeps busy (its codecs' threads and OpenCV's use a second
+    one); `2w bound` = 2 x wall(1w) / CPU(2w): the most two workers could gain on two otherwise idle
+    cores, which run the two-worker run's CPU time in no less than half of it."""
     r1, r2, rb = (run["frames"] / run["seconds"] for run in (one, two, bare))
     pss1, pss2 = one["peak_pss_mib"], two["peak_pss_mib"]
     load = max(run["load"] for run in (one, two, bare))
@@ -366,7 +367,8 @@ def row_text(
         f"{source:<11} {int(one['frames']):>6} | {r1:>7.1f}/s {r2:>7.1f}/s {rb:>7.1f}/s | {r1 / rb:>7.2f} "
         f"{r2 / r1:>5.2f} {sampled:>7.2f} | {paired['1w/bare']:>15.2f} {paired['2w/1w']:>5.2f} | "
         f"{one['cpu']:>9.2f} {two['cpu']:>5.2f} {bare['cpu']:>5.2f} "
-        f"{bare['cpu'] / one['cpu']:>7.2f} {2 * one['cpu'] / two['cpu']:>8.2f} | "
+        f"{bare['cpu'] / one['cpu']:>7.2f} {one['cpu'] / one['seconds']:>8.2f} "
+        f"{2 * one['seconds'] / two['cpu']:>8.2f} | "
         f"{pss1:>11.0f} {pss2:>5.0f} {pss2 / pss1:>5.2f} | {one['peak_rss_mib']:>11.0f} "
         f"{two['peak_rss_mib']:>5.0f} | {mib_per_1k:>9.2f} {load:>5.2f}"
     )

@@ -76,4 +76,11 @@ def test_row_text_prints_the_paired_ratios() -> None:
     cells = row.split("|")
     assert cells[2].split() == ["0.75", "1.60", "1.30"]  # 1w/bare, 2w/1w, sampled from the medians
     assert cells[3].split() == ["0.80", "1.67"]  # the paired ones
+    # CPU s: 1w, 2w, bare, bare/1w by CPU, the cores one worker used, and the bound two workers had:
+    # 2 cores run 14 CPU s in no less than 7 s, against one worker's 12 s wall
+    assert cells[4].split() == ["12.00", "14.00", "9.00", "0.75", "1.00", "1.71"]
+    one_threaded = dict(one, cpu=15.0)  # one worker's threads kept a quarter of the second core busy
+    row = bench.row_text("navsim", one_threaded, two, bare, {"1w/bare": 0.8, "2w/1w": 1.667}, 7.9)
+    cells = row.split("|")
+    assert cells[4].split()[4:] == ["1.25", "1.71"]  # the bound is set by the wall, not the CPU, of 1w
     assert len(cells) == len(bench.HEADER.split("|"))
