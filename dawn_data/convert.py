@@ -37,7 +37,7 @@ from dawn_data.records import FrameRecord, LogRecord
 from dawn_data.resample import Resampled, resample_indices
 from dawn_data.schema import arrow_schema
 from dawn_data.sources import SOURCES, import_source
-from dawn_data.video import VideoWriter
+from dawn_data.video import VideoWriter, set_decode_threads
 from dawn_data.writer import (
     DatasetWriter,
     LogParts,
@@ -293,6 +293,7 @@ def _worker_init() -> None:
 
     park_inherited_video_state()
     cv2.setNumThreads(1)
+    set_decode_threads(1)
 
 
 def _start_pool(workers: int) -> ProcessPoolExecutor:
@@ -325,6 +326,7 @@ def _run_parallel(
     limit = QUEUED_PER_WORKER * (workers - 1)
     threads = cv2.getNumThreads()
     cv2.setNumThreads(1)  # as in the workers; restored below
+    decode_threads = set_decode_threads(1)
     pool = _start_pool(workers - 1)
     pending: set[Future] = set()
     try:
@@ -350,6 +352,7 @@ def _run_parallel(
     finally:
         pool.shutdown(wait=True)
         cv2.setNumThreads(threads)
+        set_decode_threads(decode_threads)
 
 
 def convert(

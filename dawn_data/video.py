@@ -26,6 +26,26 @@ DEFAULT_GOP = 8
 # Decoding up to this many frames forward is cheaper than a seek + keyframe decode.
 SEEK_DISTANCE = 2 * DEFAULT_GOP
 
+_decode_threads = 0  # threads per decoder; 0: the codec's choice, one per core
+
+
+def set_decode_threads(count: int) -> int:
+    """Threads each decoder opened from now on may use (0: one per core); returns the previous count.
+
+    Processes that convert in parallel set 1: the cores are theirs to share, and every decoder
+    also running a thread per core would only make them take turns."""
+    global _decode_threads
+    if count < 0:
+        raise ValueError(f"decoder threads must be >= 0, got {count}")
+    previous, _decode_threads = _decode_threads, count
+    return previous
+
+
+def threaded_decoding(stream: av.video.stream.VideoStream) -> None:
+    """Let `stream` decode on frame and slice threads, as many as `set_decode_threads` allows."""
+    stream.thread_type = "AUTO"
+    stream.thread_count = _decode_threads
+
 
 class VideoWriter:
     """Write RGB frames (H, W, 3) uint8 to an MP4; the file appears only on successful close."""
@@ -126,7 +146,7 @@ class VideoReader:
             self._stream = self._container.streams.video[0]
         except (av.error.FFmpegError, IndexError) as e:
             raise DawnDataError(self.path, f"cannot open video: {e}") from e
-        self._stream.thread_type = "AUTO"
+        threaded_decoding(self._stream)
         self._next_pts: int | None = None  # pts the decoder will produce next without seeking
         self._decoder = None
         self._frame_pts_step = self._pts_step()

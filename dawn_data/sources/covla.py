@@ -58,6 +58,7 @@ from dawn_data.geometry import ecef_from_ned, ecef_to_geodetic, rotate_from_ego
 from dawn_data.kinematics import causal_rate
 from dawn_data.records import Camera, FrameRecord, LogRecord
 from dawn_data.sources.base import Source
+from dawn_data.video import threaded_decoding
 
 CAMERA = "CAM_FRONT"
 TIMESTAMP_SCALE_US = {"s": 1_000_000, "ms": 1_000, "us": 1, "ns": 0.001}
@@ -372,7 +373,7 @@ class SequentialFrames:
         try:
             self._container = av.open(str(self.path))
             stream = self._container.streams.video[0]
-            stream.thread_type = "AUTO"
+            threaded_decoding(stream)
             self._decoded = self._container.decode(stream)
         except (av.error.FFmpegError, IndexError) as e:
             raise DawnDataError(self.path, f"cannot decode video: {e}") from None

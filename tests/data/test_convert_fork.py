@@ -78,3 +78,43 @@ def test_two_workers_after_video_work_in_this_process(tmp_path: Path) -> None:
     )
     assert out.returncode == 0, out.stderr[-2000:]
     assert out.stdout.split()[0] == "same" and int(out.stdout.split()[1]) > 0
+
+
+def _decoder_threads(path: str) -> int:
+    """The thread count a decoder opened here now gets."""
+    import av
+
+    from dawn_data.video import threaded_decoding
+
+    with av.open(path) as container:
+        stream = container.streams.video[0]
+        threaded_decoding(stream)
+        return stream.thread_count
+
+
+@linux_only
+def test_parallel_conversion_decodes_on_one_thread_per_process(tmp_path: Path) -> None:
+    """Workers, and this process while it converts beside them, open decoders of one thread each (the
+    processes share the cores); alone, this process's decoders take the codec's own thread count."""
+    import numpy as np
+
+    from dawn_data.video import write_video
+
+    video = tmp_path / "v.mp4"
+    write_video(video, [np.zeros((64, 64, 3), dtype=np.uint8)] * 4, 2.0)
+    alone = _decoder_threads(str(video))
+    assert alone == 0  # the codec's choice: a thread per core
+    pool = conv._start_pool(1)
+    try:
+        assert pool.submit(_decoder_threads, str(video)).result(timeout=60) == 1
+    finally:
+        pool.shutdown()
+    beside: list[int] = []
+
+    def task(log: str) -> None:
+        beside.append(_decoder_threads(str(video)))  # runs here, while the pool's worker is up
+        return None
+
+    conv._run_parallel(2, ["a", "b"], task, lambda result: None)
+    assert beside == [1, 1]
+    assert _decoder_threads(str(video)) == alone
