@@ -64,6 +64,7 @@ CAMERA = "CAM_FRONT"
 TIMESTAMP_SCALE_US = {"s": 1_000_000, "ms": 1_000, "us": 1, "ns": 0.001}
 _DATE = re.compile(r"^(\d{4}-\d{2}-\d{2})--")
 _FRAME_KEY = re.compile(r"[0-9]+")
+_FLOAT_MAX = float(np.finfo(np.float64).max)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -143,23 +144,38 @@ def _flag(d: dict, key: str, path: Path | str, line: int) -> bool | None:
     return d[key]
 
 
+def _numbers(value: object, shape: tuple[int, ...]) -> list | None:
+    """The leaves of `value` in row-major order where it is nested lists of `shape` whose leaves are
+    finite JSON numbers (int or float, not bool), else None."""
+    if type(value) is not list or len(value) != shape[0]:
+        return None
+    if len(shape) == 1:
+        for v in value:
+            if type(v) is int:
+                if not -_FLOAT_MAX <= v <= _FLOAT_MAX:  # no float64 holds it
+                    return None
+            elif type(v) is not float or not math.isfinite(v):
+                return None
+        return value
+    out: list = []
+    for row in value:
+        leaves = _numbers(row, shape[1:])
+        if leaves is None:
+            return None
+        out += leaves
+    return out
+
+
 def _array(d: dict, key: str, shapes: tuple[tuple[int, ...], ...], path: Path | str, line: int):
     """The field as a float array of one of `shapes`, or None where absent."""
     if key not in d or d[key] is None:
         return None
-    a = None
-    try:
-        raw = np.array(d[key], dtype=object)
-        if raw.shape in shapes and all(
-            isinstance(v, (int, float)) and not isinstance(v, bool) for v in raw.flat
-        ):
-            a = raw.astype(np.float64)
-    except (TypeError, ValueError, OverflowError):
-        pass
-    if a is None or not np.all(np.isfinite(a)):
-        want = " or ".join("x".join(map(str, s)) for s in shapes)
-        raise DawnDataError(path, f"line {line}: {key} must be a finite {want} array of numbers")
-    return a
+    for shape in shapes:  # plain Python: 7 small arrays per record, 20 records a second of video
+        leaves = _numbers(d[key], shape)
+        if leaves is not None:
+            return np.array(leaves, dtype=np.float64).reshape(shape)
+    want = " or ".join("x".join(map(str, s)) for s in shapes)
+    raise DawnDataError(path, f"line {line}: {key} must be a finite {want} array of numbers")
 
 
 @dataclass(frozen=True)

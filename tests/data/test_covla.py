@@ -22,6 +22,7 @@ from dawn_data.resample import resample_indices
 from dawn_data.sources.covla import (
     CovlaSource,
     SequentialFrames,
+    _array,
     iter_json_records,
     parse_caption,
     parse_state,
@@ -568,3 +569,32 @@ def test_concatenated_records_report_their_lines():
     assert line == 3
     with pytest.raises(DawnDataError, match="line 3: vEgo must be a finite number"):
         parse_state(v, "s.jsonl", line)
+
+
+_EXTRINSIC_3X4 = [[1, 0, 0, 0], [0, 1, 0, 0], [0, 0, 1, 2]]
+
+
+@pytest.mark.parametrize(
+    "value, shapes, expected",
+    [
+        ([1, 2.5, -3], ((3,),), np.array([1.0, 2.5, -3.0])),  # JSON ints are numbers
+        (_EXTRINSIC_3X4, ((4, 4), (3, 4)), np.array(_EXTRINSIC_3X4, dtype=float)),  # the shape that fits
+        ([True, 0.0, 0.0], ((3,),), None),  # a bool is not a number here
+        ([1.0, "2", 3.0], ((3,),), None),
+        ([1.0, 2.0], ((3,),), None),
+        ([[1.0, 2.0, 3.0], [4.0, 5.0]], ((2, 3),), None),  # ragged
+        ([[1.0, 2.0, 3.0]], ((3,),), None),  # nested one level too deep
+        ([1.0, float("inf"), 3.0], ((3,),), None),
+        ([1.0, 10**400, 3.0], ((3,),), None),  # no float64 holds it
+        ({"x": 1.0}, ((3,),), None),
+    ],
+)  # fmt: skip
+def test_state_arrays_are_finite_numbers_of_the_shape(value, shapes, expected) -> None:
+    record = {"velocities_calib": value}
+    if expected is None:
+        with pytest.raises(DawnDataError, match="line 4: velocities_calib must be a finite"):
+            _array(record, "velocities_calib", shapes, "s.jsonl", 4)
+        return
+    got = _array(record, "velocities_calib", shapes, "s.jsonl", 4)
+    assert got.dtype == np.float64 and got.shape == expected.shape
+    np.testing.assert_array_equal(got, expected)
