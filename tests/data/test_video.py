@@ -2,7 +2,7 @@ import numpy as np
 import pytest
 
 from dawn_data.errors import DawnDataError
-from dawn_data.video import VideoReader, VideoWriter, write_video
+from dawn_data.video import VideoReader, VideoWriter, set_decode_threads, write_video
 from tests.fixtures.pattern_source import pattern_image
 
 
@@ -67,3 +67,22 @@ def test_out_of_range_and_missing(tmp_path):
     (tmp_path / "zero.mp4").write_bytes(b"")
     with pytest.raises(DawnDataError, match="zero.mp4"):
         VideoReader(tmp_path / "zero.mp4")
+
+
+def test_decoder_threads_apply_to_readers_opened_after(tmp_path):
+    path = tmp_path / "v.mp4"
+    write_video(path, [np.zeros((32, 32, 3), dtype=np.uint8)] * 3, 2.0)
+    previous = set_decode_threads(1)
+    try:
+        with VideoReader(path) as one:
+            assert one._stream.thread_count == 1
+            assert set_decode_threads(0) == 1  # the count it replaces
+            with VideoReader(path) as auto:
+                assert auto._stream.thread_count == 0  # the codec's choice
+            assert one._stream.thread_count == 1  # an open reader keeps what it was opened with
+            frames = one.read([0, 2])
+            assert frames.shape == (2, 32, 32, 3)
+        with pytest.raises(ValueError, match="decoder threads must be >= 0"):
+            set_decode_threads(-1)
+    finally:
+        set_decode_threads(previous)
