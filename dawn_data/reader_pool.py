@@ -21,7 +21,7 @@ from typing import Any
 import numpy as np
 
 from dawn_data.forking import fork_guard, park, park_inherited_video_state
-from dawn_data.video import VideoReader
+from dawn_data.video import VideoReader, set_decode_threads
 
 
 class ReaderPool:
@@ -97,5 +97,8 @@ def fork_safe_iter(loader: Any) -> Iterator:
 
 def fork_safe_worker_init(worker_id: int) -> None:
     """DataLoader ``worker_init_fn``: set aside the video scaler a forked worker inherits from its parent
-    (a cache built in the same process, a test that read a video; `dawn_data.forking`)."""
+    (a cache built in the same process, a test that read a video; `dawn_data.forking`), and decode on
+    one thread: the workers share the cores with each other and with the process they feed, and a
+    clip is a few frames after a seek, where a decoder's frame threads mostly wait to fill."""
     park_inherited_video_state()
+    set_decode_threads(1)

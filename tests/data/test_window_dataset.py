@@ -19,6 +19,7 @@ import shapely
 import torch
 
 from dawn_data.dataset import Dataset
+from dawn_data.video import VideoReader
 from dawn_data.window_dataset import FIELDS, WindowDataset, WindowLoader, collate
 
 ALL = list(FIELDS)
@@ -207,6 +208,29 @@ def test_loader_with_two_workers_after_reads_in_the_parent(small_navsim):
                 for key in ("clip", "future_poses", "agents", "bev"):
                     assert torch.equal(batch[key][k], expected[i][key]), key
         assert sorted(seen) == list(range(len(wd)))
+
+
+class _DecoderThreads(torch.utils.data.Dataset):
+    """Each item: the thread count a decoder opened by the reading process gets."""
+
+    def __init__(self, video) -> None:
+        self.video = video
+
+    def __len__(self) -> int:
+        return 2
+
+    def __getitem__(self, i: int) -> dict:
+        with VideoReader(self.video) as reader:
+            return {"threads": torch.tensor(reader._stream.thread_count)}
+
+
+def test_loader_workers_decode_on_one_thread(small_navsim):
+    ds = Dataset(small_navsim)
+    video = ds.video_path(ds.log_ids[0])
+    here = _DecoderThreads(video)[0]["threads"].item()
+    loader = WindowLoader(_DecoderThreads(video), batch_size=1, num_workers=2)
+    assert [batch["threads"].item() for batch in loader] == [1, 1]
+    assert _DecoderThreads(video)[0]["threads"].item() == here == 0  # this process keeps the codec's
 
 
 def test_collate_stacks_tensors_and_lists_strings(small_navsim):
