@@ -1,10 +1,13 @@
 """Conversion throughput and memory per source, with 1 and 2 workers, against the strong bare loop.
 
-The bare loop is the per-core limit of conversion: the frames conversion keeps, decoded by the
-source's own loader the way conversion decodes them (JPEGs at the smallest libjpeg scale that
-covers the resize: `dawn_data.image.cover_frame`), resized and encoded with the converter's own
-encoder settings, in one process, timing nothing else: no index loading, metadata, Parquet or
-maps. `1w/bare` is conversion with one worker over that loop; `2w/1w` the two-worker speedup.
+The bare loop is the one-process limit of conversion, with one worker's library threads: the frames
+conversion keeps, decoded by the source's own loader the way conversion decodes them (JPEGs at the
+smallest libjpeg scale that covers the resize: `dawn_data.image.cover_frame`), resized and encoded
+with the converter's own encoder settings, in one process, timing nothing else: no index loading,
+metadata, Parquet or maps. `1w/bare` is conversion with one worker over that loop; `2w/1w` the
+two-worker speedup; `1w cores` the cores one worker keeps busy (CPU / wall: its decoders' and
+OpenCV's threads use a second one); `2w bound` = 2 x wall(1w) / CPU(2w), the most two workers
+could gain on two idle cores.
 
 Every run is a fresh Python process (libraries imported before the clock starts, the source's
 index and caches not loaded), so each pays what a `dawn-data convert` run pays, worker start-up
