@@ -287,13 +287,20 @@ def _pool_context():
     return mp.get_context("fork" if sys.platform.startswith("linux") else "spawn")
 
 
-def _worker_init() -> None:
-    # Parallelism comes from the processes: library thread pools would only oversubscribe the cores.
+def _one_library_thread() -> tuple[int, int]:
+    """Hold OpenCV, and the video decoders opened from now on, to one thread in this process; returns
+    the previous (OpenCV, decoder) thread counts. Parallelism comes from the processes: library thread
+    pools would only oversubscribe the cores."""
     import cv2
 
-    park_inherited_video_state()
+    previous = cv2.getNumThreads(), set_decode_threads(1)
     cv2.setNumThreads(1)
-    set_decode_threads(1)
+    return previous
+
+
+def _worker_init() -> None:
+    park_inherited_video_state()
+    _one_library_thread()
 
 
 def _start_pool(workers: int) -> ProcessPoolExecutor:
@@ -324,9 +331,7 @@ def _run_parallel(
     import cv2
 
     limit = QUEUED_PER_WORKER * (workers - 1)
-    threads = cv2.getNumThreads()
-    cv2.setNumThreads(1)  # as in the workers; restored below
-    decode_threads = set_decode_threads(1)
+    threads, decode_threads = _one_library_thread()  # as in the workers; restored below
     pool = _start_pool(workers - 1)
     pending: set[Future] = set()
     try:
