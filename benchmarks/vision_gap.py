@@ -177,7 +177,7 @@ def main() -> None:
                 ranges += f" {min(values):.2f}-{max(values):.2f} |"
         print(
             f"| {family} | {len(idx)} | {row['constant velocity']:.2f} | {row['ego-status MLP']:.2f} | "
-            f"{row['privileged MLP']:.2f} | {100 * gaps[family]:.0f} %{mark} |{ranges}"
+            f"{row['privileged MLP']:.2f} | {100 * gaps[family]:.1f} %{mark} |{ranges}"
         )
     ok = all(gaps[f] >= 0.30 for f in GAP_FAMILIES if f in gaps)
     print()

@@ -12,14 +12,20 @@ when nothing is there):
 
 * light: a stop line ahead is recorded, it is red, flashing green or amber (the last two where the
   source records the phase: the synthetic corpus does, OpenScene does not), its distance;
-* pedestrian: the nearest pedestrian ahead near the road, its distance, lateral offset and lateral
-  velocity (walking towards the ego's path or away);
-* stopped: the nearest vehicle standing (< 0.5 m/s) in the ego's lane, its distance;
-* lead: the nearest vehicle in the ego's lane, its distance and speed;
-* joining: the nearest vehicle moving off the shoulder in the ego's direction (not yet in the
-  lane), its distance and lateral offset;
-* oncoming: the nearest vehicle coming the other way ahead, its distance and speed (whether a gap
-  allows overtaking a stopped car).
+* pedestrian: the nearest pedestrian ahead on the ego's path (within PATH_HALF_WIDTH of its line) or
+  walking into it, its distance, lateral offset and lateral velocity, and how many seconds pass,
+  at their current velocities, until every such pedestrian is out of the path (the longest wait a
+  yielding driver faces; CLEAR_CAP_S when one stands in it). A pedestrian who has crossed the path
+  and walks away, or stands beside it, does not count: taking the nearest one near the road
+  regardless told the MLP of walkers who no longer mattered and hid the one still crossing;
+* stopped: the nearest vehicle standing (< 0.5 m/s) in the ego's lane, its distance.
+
+That is the scenario state the benchmark asks for, and no more. The MLP was also given the lead
+vehicle in the ego's lane, a vehicle pulling out of the shoulder and the nearest oncoming one;
+trained on the demo's 30 logs those nine inputs let it fit its training windows in ways that do
+not carry over (held-out L2@3s over all windows 1.38 m with them, 1.05 m without, the pedestrian
+features as above), and without them it is the better planner on each of the three corpora in the
+README's "Benchmarks".
 """
 
 from __future__ import annotations
@@ -37,6 +43,9 @@ from dawn_model.eval.scenes import Scene, SceneBatch, stack_scenes
 RANGE_M = 100.0  # farther than this ahead counts as nothing there
 LANE_HALF_WIDTH = 1.9  # the ego lane's half width where the map has no lanes, m
 PEDESTRIAN_ROOTS = ("human", "pedestrian")
+PATH_HALF_WIDTH = LANE_HALF_WIDTH + 1.0  # a pedestrian this close to the ego's line is in its way, m
+WALKING = 0.3  # m/s: a pedestrian moving slower across the road stands
+CLEAR_CAP_S = 10.0  # the clear time of a pedestrian standing in the path, s
 SCENARIO_FEATURES = (
     "light_present",
     "light_red",
@@ -47,17 +56,9 @@ SCENARIO_FEATURES = (
     "pedestrian_distance",
     "pedestrian_lateral",
     "pedestrian_lateral_speed",
+    "pedestrian_clear_time",
     "stopped_present",
     "stopped_distance",
-    "lead_present",
-    "lead_distance",
-    "lead_speed",
-    "joining_present",
-    "joining_distance",
-    "joining_lateral",
-    "oncoming_present",
-    "oncoming_distance",
-    "oncoming_speed",
 )
 
 
@@ -71,6 +72,7 @@ FEATURE_SCALES = {
     "distance": 25.0,
     "lateral": 5.0,
     "speed": 5.0,
+    "time": 5.0,
 }
 
 
@@ -119,30 +121,29 @@ def scenario_state(scene: Scene) -> np.ndarray:
             in_lane = shapely.contains_xy(lane, x, y)
         else:
             in_lane = np.abs(y) < LANE_HALF_WIDTH
-        sel = walker & front & (np.abs(y) < 12.0)
+        on_path = np.abs(y) < PATH_HALF_WIDTH
+        # walking towards the ego's line from either side of the road
+        entering = (np.abs(vy) > WALKING) & (y * vy < 0.0) & (np.abs(y) < 12.0)
+        sel = walker & front & (on_path | entering)
         if sel.any():
             j = np.flatnonzero(sel)[np.argmin(x[sel])]
+            y_sel, vy_sel = y[sel], vy[sel]
+            # until the far edge of the path in the direction each walks
+            clear = np.where(
+                np.abs(vy_sel) > WALKING,
+                (PATH_HALF_WIDTH - y_sel * np.sign(vy_sel)) / np.maximum(np.abs(vy_sel), WALKING),
+                CLEAR_CAP_S,
+            )
             f.update(
                 pedestrian_present=1.0,
                 pedestrian_distance=float(x[j]),
                 pedestrian_lateral=float(y[j]),
                 pedestrian_lateral_speed=float(vy[j]),
+                pedestrian_clear_time=float(np.clip(clear.max(), 0.0, CLEAR_CAP_S)),
             )
         sel = vehicle & front & in_lane & (speed < 0.5)
         if sel.any():
             f.update(stopped_present=1.0, stopped_distance=float(np.min(x[sel])))
-        sel = vehicle & front & in_lane
-        if sel.any():
-            j = np.flatnonzero(sel)[np.argmin(x[sel])]
-            f.update(lead_present=1.0, lead_distance=float(x[j]), lead_speed=float(vx[j]))
-        sel = vehicle & front & ~in_lane & (vx > 0.3) & (np.abs(y) < 8.0)
-        if sel.any():
-            j = np.flatnonzero(sel)[np.argmin(x[sel])]
-            f.update(joining_present=1.0, joining_distance=float(x[j]), joining_lateral=float(y[j]))
-        sel = vehicle & (x > -5.0) & (x < RANGE_M) & ~in_lane & (vx < -0.5) & (np.abs(y) < 8.0)
-        if sel.any():
-            j = np.flatnonzero(sel)[np.argmin(x[sel])]
-            f.update(oncoming_present=1.0, oncoming_distance=float(x[j]), oncoming_speed=float(-vx[j]))
     out[:] = [f[k] for k in SCENARIO_FEATURES]
     return out.astype(np.float32)
 

@@ -65,15 +65,35 @@ def test_scenario_state_reads_lights_pedestrians_and_vehicles_on_the_path():
     assert flashing[F["light_red"]] == 0 and flashing[F["light_distance"]] == 40.0
     assert f[F["pedestrian_present"]] == 1 and f[F["pedestrian_distance"]] == 30.0
     assert f[F["pedestrian_lateral"]] == -4.0 and f[F["pedestrian_lateral_speed"]] == pytest.approx(1.4)
+    # out of the path (2.9 m left of the ego's line) at 1.4 m/s: 6.9 m to walk
+    assert f[F["pedestrian_clear_time"]] == pytest.approx(6.9 / 1.4)
     assert f[F["stopped_present"]] == 1 and f[F["stopped_distance"]] == 45.0
-    assert f[F["lead_distance"]] == 45.0 and f[F["lead_speed"]] == 0.0
-    assert f[F["joining_present"]] == 1 and f[F["joining_distance"]] == 25.0
-    assert (
-        f[F["oncoming_present"]] == 1 and f[F["oncoming_distance"]] == 20.0 and f[F["oncoming_speed"]] == 8.0
-    )
+    moving = scenario_state(scene(8.0, [("m", "vehicle.car", (30.0, 0.0, 0.0, 4.5, 1.9, 6.0, 0.0))]))
+    assert moving[F["stopped_present"]] == 0  # a car driving ahead in the lane is not stopped
+    other_lane = scenario_state(scene(8.0, [("q", "vehicle.car", (30.0, 3.5, 0.0, 4.5, 1.9, 0.0, 0.0))]))
+    assert other_lane[F["stopped_present"]] == 0
     empty = scenario_state(scene(8.0))
     assert empty[F["light_present"]] == 0 and empty[F["stopped_present"]] == 0
     assert empty[F["light_distance"]] == empty[F["stopped_distance"]] == 100.0
+
+
+def test_only_pedestrians_on_the_path_or_walking_into_it_count():
+    crossed = ("a", "human.pedestrian.adult", (12.0, 4.0, 1.57, 0.5, 0.6, 0.0, 1.4))  # walks away
+    beside = ("b", "human.pedestrian.adult", (15.0, -6.0, 0.0, 0.5, 0.6, 0.0, 0.0))  # stands on the verge
+    crossing = ("c", "human.pedestrian.adult", (14.0, 0.5, 1.57, 0.5, 0.6, 0.0, 1.2))
+    f = scenario_state(scene(8.0, [crossed, beside, crossing]))
+    assert f[F["pedestrian_present"]] == 1 and f[F["pedestrian_distance"]] == 14.0
+    assert f[F["pedestrian_clear_time"]] == pytest.approx((2.9 - 0.5) / 1.2)
+    none = scenario_state(scene(8.0, [crossed, beside]))
+    assert none[F["pedestrian_present"]] == 0 and none[F["pedestrian_distance"]] == 100.0
+    # one standing in the path holds the ego for as long as the feature tells
+    standing = ("d", "pedestrian", (20.0, -1.0, 0.0, 0.5, 0.6, 0.0, 0.0))
+    g = scenario_state(scene(8.0, [crossing, standing]))
+    assert g[F["pedestrian_distance"]] == 14.0 and g[F["pedestrian_clear_time"]] == 10.0
+    # from the far side, walking towards the ego's line
+    left = ("e", "pedestrian", (9.0, 7.0, -1.57, 0.5, 0.6, 0.0, -1.0))
+    h = scenario_state(scene(8.0, [left]))
+    assert h[F["pedestrian_distance"]] == 9.0 and h[F["pedestrian_clear_time"]] == pytest.approx(9.9)
 
 
 def _light_scenes(n: int, seed: int) -> list[Scene]:
