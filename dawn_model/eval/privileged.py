@@ -11,7 +11,10 @@ Features (`SCENARIO_FEATURES`, distances in metres along the anchor's x axis, ca
 when nothing is there):
 
 * light: a stop line ahead is recorded, it is red, flashing green or amber (the last two where the
-  source records the phase: the synthetic corpus does, OpenScene does not), its distance;
+  source records the phase: the synthetic corpus does, OpenScene does not), its distance, and how
+  long it has shown that state, counted over the log's frames up to the anchor (`Scene.light_ages`,
+  capped at PHASE_CAP_S): what a camera watching the light since then has seen, and what tells
+  a flashing green that is about to turn amber from one that has just begun;
 * pedestrian: the nearest pedestrian ahead on the ego's path (within PATH_HALF_WIDTH of its line) or
   walking into it, its distance, lateral offset and lateral velocity, and how many seconds pass,
   at their current velocities, until every such pedestrian is out of the path (the longest wait a
@@ -24,8 +27,8 @@ That is the scenario state the benchmark asks for, and no more. The MLP was also
 vehicle in the ego's lane, a vehicle pulling out of the shoulder and the nearest oncoming one;
 trained on the demo's 30 logs those nine inputs let it fit its training windows in ways that do
 not carry over (held-out L2@3s over all windows 1.38 m with them, 1.05 m without, the pedestrian
-features as above), and without them it is the better planner on each of the three corpora in the
-README's "Benchmarks".
+features as above and before the light's phase time), and without them it is the better planner on
+each of the three corpora in the README's "Benchmarks".
 """
 
 from __future__ import annotations
@@ -45,6 +48,7 @@ LANE_HALF_WIDTH = 1.9  # the ego lane's half width where the map has no lanes, m
 PEDESTRIAN_ROOTS = ("human", "pedestrian")
 PATH_HALF_WIDTH = LANE_HALF_WIDTH + 1.0  # a pedestrian this close to the ego's line is in its way, m
 WALKING = 0.3  # m/s: a pedestrian moving slower across the road stands
+PHASE_CAP_S = 15.0  # longer than any phase of the synthetic lights, s
 CLEAR_CAP_S = 10.0  # the clear time of a pedestrian standing in the path, s
 SCENARIO_FEATURES = (
     "light_present",
@@ -52,6 +56,7 @@ SCENARIO_FEATURES = (
     "light_flashing",
     "light_amber",
     "light_distance",
+    "light_phase_time",
     "pedestrian_present",
     "pedestrian_distance",
     "pedestrian_lateral",
@@ -94,16 +99,22 @@ def scenario_state(scene: Scene) -> np.ndarray:
     for key in SCENARIO_FEATURES:
         if key.endswith("distance"):
             f[key] = RANGE_M
-    lights = scene.lights[np.isfinite(scene.lights[:, 0])] if len(scene.lights) else scene.lights
-    ahead = lights[(lights[:, 0] > 0.0) & (lights[:, 0] < RANGE_M) & (np.abs(lights[:, 1]) < 10.0)]
-    if len(ahead):
-        nearest = ahead[np.argmin(ahead[:, 0])]
+    lights = scene.lights
+    ages = scene.light_ages if len(scene.light_ages) == len(lights) else np.zeros(len(lights))
+    if len(lights):
+        keep = np.isfinite(lights[:, 0])
+        keep &= (lights[:, 0] > 0.0) & (lights[:, 0] < RANGE_M) & (np.abs(lights[:, 1]) < 10.0)
+        lights, ages = lights[keep], ages[keep]
+    if len(lights):
+        i = int(np.argmin(lights[:, 0]))
+        nearest = lights[i]
         f.update(
             light_present=1.0,
             light_red=float(nearest[2]),
             light_flashing=float(nearest[3]),
             light_amber=float(nearest[4]),
             light_distance=float(nearest[0]),
+            light_phase_time=float(min(ages[i], PHASE_CAP_S)),
         )
 
     boxes = scene.agents[0]

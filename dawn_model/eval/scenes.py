@@ -123,6 +123,9 @@ class Scene:
     # unknown), red (1.0) or not (0.0), and flashing green, amber (1.0 or 0.0; 0.0 where the source
     # records no phase, as OpenScene)
     lights: np.ndarray = field(default_factory=lambda: np.empty((0, 5)))
+    # (L,) seconds each of those lights has shown its current state, as far back as the log's frames
+    # up to the anchor go (0.0 at a log's first frame, or where the state just changed)
+    light_ages: np.ndarray = field(default_factory=lambda: np.empty(0))
 
     def gt_trajectory(self, num_poses: int) -> np.ndarray:
         """The recorded future: (num_poses, 3) poses at dt steps."""
@@ -204,6 +207,22 @@ def _lights_in_frame(lights: list | None, ox: float, oy: float, oyaw: float) -> 
     return np.stack([lx, ly, np.array(red), np.array(flashing), np.array(amber)], axis=1)
 
 
+def _light_ages(lights: list | None, dt: float) -> list[dict[str, float]]:
+    """Per frame: light id -> seconds it has shown its current state (red and phase), counted over
+    that frame and the ones before it only."""
+    out: list[dict[str, float]] = []
+    state: dict[str, tuple] = {}
+    for frame in lights or []:
+        ages = {}
+        for v in frame or []:
+            key = (bool(v["red"]), v.get("phase"))
+            previous = out[-1].get(v["id"]) if out else None
+            ages[v["id"]] = previous + dt if previous is not None and state.get(v["id"]) == key else 0.0
+            state[v["id"]] = key
+        out.append(ages)
+    return out
+
+
 def scenes_from_log(
     log_id: str,
     frames: pl.DataFrame,
@@ -221,6 +240,7 @@ def scenes_from_log(
     rows = frames.select([c for c in frames.columns if c not in ("agents", "traffic_lights")]).to_dicts()
     lights = frames["traffic_lights"].to_list() if "traffic_lights" in frames.columns else None
     agents = frames["agents"].to_list()
+    ages = _light_ages(lights, dt)
     scenes = []
     for w in windows.iter_rows(named=True):
         a, first, last = int(w["anchor_frame"]), int(w["first_frame"]), int(w["last_frame"])
@@ -262,6 +282,7 @@ def scenes_from_log(
                 speeds=window_speed,
                 family=rows[a].get("scenario"),
                 lights=_lights_in_frame(lights[a] if lights is not None else None, ox, oy, oyaw),
+                light_ages=np.array([ages[a][v["id"]] for v in (lights[a] or [])] if lights else [], float),
             )
         )
     return scenes

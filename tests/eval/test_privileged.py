@@ -13,7 +13,7 @@ from dawn_model.eval.baselines import EgoStatusMLP
 from dawn_model.eval.families import L2_3S, family_groups, information_gap, l2_at, per_family
 from dawn_model.eval.privileged import SCENARIO_FEATURES, PrivilegedMLP, scenario_state
 from dawn_model.eval.report import write_report
-from dawn_model.eval.scenes import Boxes, Scene
+from dawn_model.eval.scenes import Boxes, Scene, _light_ages
 
 DT = 0.5
 EGO_LANE = box(-100, -1.75, 250, 1.75)
@@ -94,6 +94,39 @@ def test_only_pedestrians_on_the_path_or_walking_into_it_count():
     left = ("e", "pedestrian", (9.0, 7.0, -1.57, 0.5, 0.6, 0.0, -1.0))
     h = scenario_state(scene(8.0, [left]))
     assert h[F["pedestrian_distance"]] == 9.0 and h[F["pedestrian_clear_time"]] == pytest.approx(9.9)
+
+
+def _light(lid: str, red: bool, phase: str | None) -> dict:
+    return {"id": lid, "red": red, "stop_x": 10.0, "stop_y": 0.0, "phase": phase}
+
+
+def test_light_ages_count_the_frames_a_state_has_lasted_and_read_no_later_frame():
+    g, f, a, r = (False, "green"), (False, "flashing"), (False, "amber"), (True, "red")
+    states = [g, g, f, f, f, a, r, r]
+    frames = [
+        [_light("L", *st), _light("M", True, None)] if k != 4 else [_light("L", *st)]
+        for k, st in enumerate(states)
+    ]
+    ages = _light_ages(frames, 0.5)
+    assert [d["L"] for d in ages] == [0.0, 0.5, 0.0, 0.5, 1.0, 0.0, 0.0, 0.5]
+    # M is missing at frame 4: its count starts again when it comes back
+    assert [d.get("M") for d in ages] == [0.0, 0.5, 1.0, 1.5, None, 0.0, 0.5, 1.0]
+    for k in range(len(frames)):  # the log cut after frame k gives frame k the same ages
+        assert _light_ages(frames[: k + 1], 0.5)[k] == ages[k]
+    assert _light_ages(None, 0.5) == [] and _light_ages([None, []], 0.5) == [{}, {}]
+
+
+def test_the_light_phase_time_is_the_nearest_light_aheads():
+    s = scene(
+        8.0, lights=[[-5.0, -1.7, 1.0, 0.0, 0.0], [40.0, -1.7, 0.0, 1.0, 0.0], [70.0, -1.7, 1.0, 0.0, 0.0]]
+    )
+    s.light_ages = np.array([9.0, 1.5, 4.0])
+    f = scenario_state(s)
+    assert f[F["light_distance"]] == 40.0 and f[F["light_phase_time"]] == 1.5
+    s.light_ages = np.array([9.0, 40.0, 4.0])
+    assert scenario_state(s)[F["light_phase_time"]] == 15.0  # capped
+    s.light_ages = np.empty(0)  # a scene built without ages reads 0
+    assert scenario_state(s)[F["light_phase_time"]] == 0.0
 
 
 def _light_scenes(n: int, seed: int) -> list[Scene]:
