@@ -211,15 +211,15 @@ def _light_ages(lights: list | None, dt: float) -> list[dict[str, float]]:
     """Per frame: light id -> seconds it has shown its current state (red and phase), counted over
     that frame and the ones before it only."""
     out: list[dict[str, float]] = []
-    state: dict[str, tuple] = {}
+    last: dict[str, tuple] = {}  # light id -> (state, age) at the frame before
     for frame in lights or []:
-        ages = {}
+        now = {}
         for v in frame or []:
-            key = (bool(v["red"]), v.get("phase"))
-            previous = out[-1].get(v["id"]) if out else None
-            ages[v["id"]] = previous + dt if previous is not None and state.get(v["id"]) == key else 0.0
-            state[v["id"]] = key
-        out.append(ages)
+            state = (bool(v["red"]), v.get("phase"))
+            before = last.get(v["id"])
+            now[v["id"]] = (state, before[1] + dt if before is not None and before[0] == state else 0.0)
+        out.append({lid: age for lid, (_, age) in now.items()})
+        last = now
     return out
 
 
