@@ -7,9 +7,15 @@ run-to-run noise a setting's difference has to be read against. Printed per sett
 protocol) and L2@3s (nuScenes protocol), mean, standard deviation and range over the seeds, and the median
 latency of one plan at batch 1 (clip encoding included) at the trained K and at K = 0.
 
-    python benchmarks/refine_steps.py --checkpoint RUN --data DATASET [--steps 0,1,2,3] [--seeds 0,1,2,3,4]
+    python benchmarks/refine_steps.py --checkpoint RUN [RUN ...] --data DATASET [--steps 0,1,2,3] \\
+        [--seeds 0,1,2,3,4]
 
 Steps 0 is the model's own setting (refine_steps = 0: every refinement takes sample_steps).
+
+Several checkpoints (the same recipe trained with other `[stage4] seed`s) add the noise of training: the
+figures above for each, then per setting the mean and spread of the runs' means, and the paired
+difference from the first setting per run against the spread of the first setting over the runs. A
+difference inside the training noise is one that another `make demo` run would not reproduce.
 """
 
 from __future__ import annotations
@@ -35,7 +41,13 @@ def spread(values: list[float]) -> str:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--checkpoint", type=Path, required=True, help="stage-4 run or checkpoint")
+    ap.add_argument(
+        "--checkpoint",
+        type=Path,
+        nargs="+",
+        required=True,
+        help="stage-4 runs or checkpoints; several: the same recipe trained with other seeds",
+    )
     ap.add_argument("--data", type=Path, required=True, help="unified dataset with its window index")
     ap.add_argument("--split", default="val,test")
     ap.add_argument("--steps", default="0,1,2,3", help="refine_steps values (0: sample_steps)")
@@ -48,13 +60,27 @@ def main() -> None:
     steps = [int(s) for s in args.steps.split(",")]
     seeds = [int(s) for s in args.seeds.split(",")]
     splits = [s.strip() for s in args.split.split(",") if s.strip()]
-    model, path = load_dawn(args.checkpoint, torch.device("cpu"))
+    means: dict[int, dict[str, list[float]]] = {s: {m: [] for m in METRICS.values()} for s in steps}
+    for checkpoint in args.checkpoint:
+        values = measure(checkpoint, args.data, splits, steps, seeds, args.latency_repeats)
+        for s in steps:
+            for metric in METRICS.values():
+                means[s][metric].append(statistics.mean(values[s][metric]))
+    if len(args.checkpoint) > 1:
+        training_noise(means, steps)
+
+
+def measure(
+    checkpoint: Path, dataset: Path, splits: list[str], steps: list[int], seeds: list[int], repeats: int
+) -> dict[int, dict[str, list[float]]]:
+    """One checkpoint's metrics per setting and solver seed (and its latencies); prints them."""
+    model, path = load_dawn(checkpoint, torch.device("cpu"))
     rounds = model.cfg.interaction.rounds
     print(
         f"checkpoint {path}: sample_steps {model.cfg.diffusion.sample_steps}, K = {rounds}; "
         f"torch threads {torch.get_num_threads()}, load {os.getloadavg()[0]:.1f}"
     )
-    ds = Dataset(args.data)
+    ds = Dataset(dataset)
     data = {
         protocol: eval_windows(ds, model, splits, partial_futures=protocol == "nuscenes")
         for protocol in METRICS
@@ -73,8 +99,8 @@ def main() -> None:
                 runs.append(float(score(protocol, {"DAWN": plan}, data[protocol].scenes)["DAWN"][metric]))
             values[s][metric] = runs
         lat = data["navsim"]
-        values[s]["K"] = [plan_latency_ms(model, lat, repeats=args.latency_repeats)]
-        values[s]["K=0"] = [plan_latency_ms(model, lat, repeats=args.latency_repeats, rounds=0)]
+        values[s]["K"] = [plan_latency_ms(model, lat, repeats=repeats)]
+        values[s]["K=0"] = [plan_latency_ms(model, lat, repeats=repeats, rounds=0)]
         label = f"{s}" if s else f"0 ({model.cfg.diffusion.sample_steps})"
         pdms, l2 = spread(values[s]["PDMS"]), spread(values[s]["uniad/L2@3s"])
         print(
@@ -96,6 +122,27 @@ def main() -> None:
                 f"range of {base}: {noise:.3f})"
             )
         print(f"  refine_steps {s}: " + "; ".join(cells))
+    return values
+
+
+def training_noise(means: dict[int, dict[str, list[float]]], steps: list[int]) -> None:
+    """Per setting the spread of the runs' means; the paired difference from the first setting per run."""
+    base = steps[0]
+    runs = len(means[base]["PDMS"])
+    print(f"over {runs} trained runs (each value the run's mean over the solver seeds):")
+    for s in steps:
+        cells = "  ".join(f"{metric} {spread(means[s][metric])}" for metric in METRICS.values())
+        print(f"  refine_steps {s}: {cells}")
+    for s in steps[1:]:
+        cells = []
+        for metric in METRICS.values():
+            paired = np.subtract(means[s][metric], means[base][metric])
+            noise = max(means[base][metric]) - min(means[base][metric])
+            cells.append(
+                f"{metric} paired per run {paired.mean():+.3f} ± {paired.std(ddof=1):.3f} "
+                f"(range of {base} over the runs: {noise:.3f})"
+            )
+        print(f"  refine_steps {s} - {base}: " + "; ".join(cells))
 
 
 if __name__ == "__main__":
