@@ -10,7 +10,8 @@ latency of one plan at batch 1 (clip encoding included) at the trained K and at 
     python benchmarks/refine_steps.py --checkpoint RUN [RUN ...] --data DATASET [--steps 0,1,2,3] \\
         [--seeds 0,1,2,3,4]
 
-Steps 0 is the model's own setting (refine_steps = 0: every refinement takes sample_steps).
+Steps 0 is refine_steps = 0: every refinement takes sample_steps (the default where a pipeline sets no
+refine_steps), whatever the checkpoint's own setting.
 
 Several checkpoints (the same recipe trained with other `[stage4] seed`s) add the noise of training: the
 figures above for each, then per setting the mean and spread of the runs' means, and the paired
@@ -37,6 +38,12 @@ METRICS = {"navsim": "PDMS", "nuscenes": "uniad/L2@3s"}  # L2@3s: the error of t
 def spread(values: list[float]) -> str:
     sd = statistics.stdev(values) if len(values) > 1 else 0.0
     return f"{statistics.mean(values):7.3f} ± {sd:5.3f} [{min(values):7.3f}, {max(values):7.3f}]"
+
+
+def paired_difference(values: list[float], base: list[float]) -> tuple[float, float, float]:
+    """values - base pair by pair: (mean, standard deviation), and the range of base (its noise)."""
+    d = np.subtract(values, base)
+    return float(d.mean()), float(d.std(ddof=1)), max(base) - min(base)
 
 
 def main() -> None:
@@ -114,12 +121,10 @@ def measure(
     for s in steps[1:]:
         cells = []
         for metric in METRICS.values():
-            diff = statistics.mean(values[s][metric]) - statistics.mean(values[base][metric])
-            paired = np.subtract(values[s][metric], values[base][metric])  # same seed, same proposal
-            noise = max(values[base][metric]) - min(values[base][metric])
+            # same seed, same proposal: the mean paired difference is the difference of the means
+            diff, sd, noise = paired_difference(values[s][metric], values[base][metric])
             cells.append(
-                f"{metric} {diff:+.3f} (paired per seed {paired.mean():+.3f} ± {paired.std(ddof=1):.3f}; "
-                f"range of {base}: {noise:.3f})"
+                f"{metric} {diff:+.3f} (paired per seed {diff:+.3f} ± {sd:.3f}; range of {base}: {noise:.3f})"
             )
         print(f"  refine_steps {s}: " + "; ".join(cells))
     return values
@@ -136,11 +141,9 @@ def training_noise(means: dict[int, dict[str, list[float]]], steps: list[int]) -
     for s in steps[1:]:
         cells = []
         for metric in METRICS.values():
-            paired = np.subtract(means[s][metric], means[base][metric])
-            noise = max(means[base][metric]) - min(means[base][metric])
+            diff, sd, noise = paired_difference(means[s][metric], means[base][metric])
             cells.append(
-                f"{metric} paired per run {paired.mean():+.3f} ± {paired.std(ddof=1):.3f} "
-                f"(range of {base} over the runs: {noise:.3f})"
+                f"{metric} paired per run {diff:+.3f} ± {sd:.3f} (range of {base} over the runs: {noise:.3f})"
             )
         print(f"  refine_steps {s} - {base}: " + "; ".join(cells))
 
